@@ -1,0 +1,32 @@
+"""Benchmarks behind `muscleik bench`: the one source of speed figures.
+
+Each entry maps a published key to "module:function"; the function returns a dict with at least
+`median`, `p99` (milliseconds, or the key's own unit) and `n`, and may add context keys.
+Keys are stable once published: add new ones, never rename.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+BENCHMARKS: dict[str, str] = {
+    "model_eval_ms": "muscleik.benchmarks.bench_core:model_eval_ms",
+    "static_opt_cold_ms": "muscleik.benchmarks.bench_core:static_opt_cold_ms",
+    "static_opt_warm_ms": "muscleik.benchmarks.bench_core:static_opt_warm_ms",
+    "sensitivity_ms": "muscleik.benchmarks.bench_core:sensitivity_ms",
+}
+
+
+def run(keys: list[str] | None = None, progress=None) -> dict:
+    """Run the named benchmarks (all when `keys` is None) and return {key: result}."""
+    keys = list(BENCHMARKS) if keys is None else keys
+    unknown = [k for k in keys if k not in BENCHMARKS]
+    if unknown:
+        raise ValueError(f"unknown benchmark keys {unknown}; known: {', '.join(BENCHMARKS)}")
+    out = {}
+    for k in keys:
+        if progress:
+            progress(k)
+        module, attr = BENCHMARKS[k].split(":")
+        out[k] = getattr(importlib.import_module(module), attr)()
+    return out
