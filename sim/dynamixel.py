@@ -1,0 +1,754 @@
+"""Dynamixel servos emulated on a pseudo-terminal, speaking Protocol 2.0 at the byte level.
+
+The unmodified dynamixel-sdk (or any other master) opens the pty's path like a U2D2. Hand-written
+because the SDK implements only the master side. Layers, each usable alone:
+
+- `Servo`: one control table (bytes) with the X-series semantics the driver relies on: EEPROM
+  locked while torque is on, goal clamped to the position limits, profile-limited motion,
+  hardware error status with the alert bit and shutdown, reboot and factory reset.
+- `Emulator`: N servos on one bus: instruction packets in, status packets out (with the return
+  delay and status return level honoured), and scheduled faults.
+- `start_twin(actuators, faults, mode="process"|"thread")`: the emulator on a pty, in its own
+  process (lower tail latency: the SDK busy-polls and competes for the GIL with a thread) or in
+  a thread; returns a `DynamixelTwin` context manager with `bus_params` for the driver.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tty
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Iterable, Mapping, Sequence
+
+from muscleik.drivers.dynamixel_tables import EEPROM_END, MODELS_BY_NAME, Model, hardware_error_bits, model_by_name
+from muscleik.sim import FaultSpec
+from muscleik.sim import dxl_protocol as P
+
+TICKS_PER_REV = 4096
+# Read-only addresses outside the named fields (any write there is an access error).
+_READ_ONLY_RANGES = [(0, 7), (69, 71), (120, 148)]
+_VALID_OPERATING_MODES = {0, 1, 3, 4, 5, 16}
+_RPM_UNIT = 0.229  # rev/min per velocity count
+_ACC_UNIT = 214.577  # rev/min^2 per acceleration count
+
+
+@dataclass
+class _ActiveFault:
+    spec: FaultSpec
+    applied: bool = False
+
+
+class Servo:
+    """One emulated servo: a control table plus a motion model, times in seconds."""
+
+    def __init__(self, servo_id: int, model: Model, now: float = 0.0, position_ticks: float = 2048.0):
+        self.model = model
+        self.table = bytearray(model.table_size)
+        self._reset_fields(keep_id=False)
+        self.set("id", servo_id)
+        self.pos = float(position_ticks)  # ticks
+        self.vel = 0.0  # ticks/s
+        self.acc = 0.0  # ticks/s^2
+        self.t = now
+        self.registered: tuple[int, bytes] | None = None
+        self._extra_load = 0.0
+        self.set("goal_position", int(round(self.pos)))
+        self._publish()
+
+    # ---------------------------------------------------------------- table access
+    @property
+    def id(self) -> int:
+        return self.table[7]
+
+    def _reset_fields(self, keep_id: bool, keep_baud: bool = False, ram_only: bool = False) -> None:
+        saved = {"id": self.table[7], "baud_rate": self.table[8]}
+        for name, f in self.model.fields.items():
+            if ram_only and f.address < EEPROM_END:
+                continue
+            self._raw_write(f.address, f.size, f.default)
+        for k in range(self.model.indirect_count):  # indirect addresses default to their own data
+            self._raw_write(168 + 2 * k, 2, 224 + k)
+        if keep_id:
+            self.table[7] = saved["id"]
+        if keep_baud:
+            self.table[8] = saved["baud_rate"]
+
+    def _raw_write(self, address: int, size: int, value: int) -> None:
+        self.table[address : address + size] = (value & ((1 << (8 * size)) - 1)).to_bytes(size, "little")
+
+    def get(self, name: str) -> int:
+        f = self.model[name]
+        return int.from_bytes(self.table[f.address : f.address + f.size], "little", signed=f.signed)
+
+    def set(self, name: str, value: int) -> None:
+        f = self.model[name]
+        self._raw_write(f.address, f.size, int(value))
+
+    def _resolve(self, address: int) -> int:
+        """Indirect data addresses read/write the address their indirect address points at."""
+        if 224 <= address < 224 + self.model.indirect_count:
+            k = address - 224
+            target = int.from_bytes(self.table[168 + 2 * k : 170 + 2 * k], "little")
+            if 64 <= target < self.model.table_size and not (224 <= target < 252):
+                return target
+        return address
+
+    def read(self, address: int, length: int) -> tuple[int, bytes]:
+        """(error, data) for a READ of `length` bytes at `address`."""
+        if length < 1 or address + length > self.model.table_size:
+            return P.ERR_ACCESS, b""
+        return 0, bytes(self.table[self._resolve(a)] for a in range(address, address + length))
+
+    def write(self, address: int, data: bytes) -> int:
+        """Apply a WRITE; returns the status error number (0 = accepted). All or nothing."""
+        n = len(data)
+        if n < 1 or address + n > self.model.table_size:
+            return P.ERR_ACCESS
+        targets = [self._resolve(a) for a in range(address, address + n)]
+        for a in targets:
+            if any(lo <= a < hi for lo, hi in _READ_ONLY_RANGES):
+                return P.ERR_ACCESS
+            if a < EEPROM_END and self.table[64]:
+                return P.ERR_ACCESS
+        staged = bytearray(self.table)
+        for a, b in zip(targets, data):
+            staged[a] = b
+        err = self._validate(staged)
+        if err:
+            return err
+        torque_before = self.table[64]
+        self.table[:] = staged
+        if self.table[64] and not torque_before and self.get("hardware_error_status") & self.get("shutdown"):
+            self.table[64] = 0  # a shut-down servo refuses torque until rebooted
+            return P.ERR_RESULT_FAIL
+        self._clamp_goal()
+        return 0
+
+    def _validate(self, staged: bytearray) -> int:
+        if staged[7] > P.MAX_ID or staged[64] > 1 or staged[68] > 2:
+            return P.ERR_DATA_RANGE
+        if staged[11] not in _VALID_OPERATING_MODES:
+            return P.ERR_DATA_RANGE
+        lo = int.from_bytes(staged[52:56], "little", signed=True)
+        hi = int.from_bytes(staged[48:52], "little", signed=True)
+        if not (0 <= lo <= hi <= 4095):
+            return P.ERR_DATA_RANGE
+        return 0
+
+    def _clamp_goal(self) -> None:
+        if self.get("operating_mode") in (3,):
+            g = self.get("goal_position")
+            self.set("goal_position", min(max(g, self.get("min_position_limit")), self.get("max_position_limit")))
+
+    # ---------------------------------------------------------------- motion
+    def update(self, now: float) -> None:
+        """Advance the motion model to `now` (s): trapezoidal profile toward the goal."""
+        dt = now - self.t
+        self.t = now
+        if dt <= 0:
+            return
+        if not self.table[64]:
+            self.vel, self.acc = 0.0, 0.0
+            self._publish()
+            return
+        goal = float(self.get("goal_position"))
+        pv = self.get("profile_velocity") or self.get("velocity_limit") or 1023
+        vmax = pv * _RPM_UNIT / 60.0 * TICKS_PER_REV  # ticks/s
+        pa = self.get("profile_acceleration")
+        amax = pa * _ACC_UNIT / 3600.0 * TICKS_PER_REV if pa else math.inf  # ticks/s^2
+        v0 = self.vel
+        # integrate in small steps so that long gaps between packets stay accurate
+        steps = max(1, min(200, int(dt / 0.002) + 1))
+        h = dt / steps
+        for _ in range(steps):
+            err = goal - self.pos
+            if err == 0.0:
+                self.vel = 0.0
+                continue
+            if amax == math.inf:
+                self.vel = math.copysign(min(vmax, abs(err) / h), err)
+            else:
+                v_des = math.copysign(min(vmax, math.sqrt(2 * amax * abs(err))), err)
+                self.vel += max(-amax * h, min(amax * h, v_des - self.vel))
+            nxt = self.pos + self.vel * h
+            if (goal - nxt) * err <= 0:  # reached or crossed the goal this step
+                self.pos, self.vel = goal, 0.0
+            else:
+                self.pos = nxt
+        self.acc = (self.vel - v0) / dt
+        self._publish()
+
+    def _publish(self) -> None:
+        vel_counts = self.vel * 60.0 / TICKS_PER_REV / _RPM_UNIT
+        # current: inertia + viscous + a small constant load, in 2.69 mA counts (consistent
+        # in sign with acceleration and velocity; magnitudes are plausible, not identified)
+        current = 0.002 * self.acc + 0.05 * self.vel + (10.0 + self._extra_load) * (1 if self.table[64] else 0)
+        limit = self.get("current_limit")
+        current = max(-limit, min(limit, current))
+        self.set("present_position", int(round(self.pos)))
+        self.set("present_velocity", int(round(vel_counts)))
+        self.set("present_current", int(round(current)))
+        self.set("velocity_trajectory", int(round(vel_counts)))
+        self.set("position_trajectory", self.get("goal_position"))
+        self.set("moving", int(abs(self.vel) > 1e-6))
+        self.set("realtime_tick", int(self.t * 1000) % 32768)
+
+    # ---------------------------------------------------------------- events
+    def raise_hardware_error(self, bits: int) -> None:
+        self.set("hardware_error_status", self.get("hardware_error_status") | bits)
+        if bits & self.get("shutdown"):
+            self.table[64] = 0
+
+    def reboot(self) -> None:
+        """RAM back to defaults (torque off, errors cleared); EEPROM and position kept."""
+        self._reset_fields(keep_id=True, keep_baud=True, ram_only=True)
+        self.set("goal_position", int(round(self.pos)))
+        self.vel = self.acc = 0.0
+        self.registered = None
+        self._publish()
+
+    def factory_reset(self, option: int) -> int:
+        if self.table[64]:
+            return P.ERR_ACCESS
+        self._reset_fields(keep_id=option in (0x01, 0x02), keep_baud=option == 0x02)
+        if option not in (0x01, 0x02):
+            self.table[7] = 1
+        self.set("goal_position", int(round(self.pos)))
+        self._publish()
+        return 0
+
+    def status_error(self, error: int = 0) -> int:
+        return error | (P.ERR_ALERT if self.table[70] else 0)
+
+
+class Emulator:
+    """N servos on one Protocol 2.0 bus. `feed(bytes)` returns the replies as (delay_s, bytes).
+
+    `faults` are `FaultSpec`s scheduled `at_s` after `start` (time.monotonic() by default):
+    no-reply (the servo acts but sends no status), bad-crc (its status packets carry a wrong
+    CRC), delay (ms=, extra reply latency), hw-error (bits=overload|overheat|voltage|encoder|
+    shock), over-temp (temperature above its limit: overheating), wrong-id (answers as id+100
+    or as=N), unplug (neither acts nor answers).
+    """
+
+    def __init__(self, servos: Mapping[int, str | Model] | Iterable[int], model: str = "XM430-W350",
+                 faults: Sequence[FaultSpec] = (), clock=time.monotonic, positions: Mapping[int, float] | None = None):
+        self.clock = clock
+        self.start = clock()
+        if not isinstance(servos, Mapping):
+            servos = {i: model for i in servos}
+        positions = positions or {}
+        self.servos: dict[int, Servo] = {}
+        for i, m in servos.items():
+            mdl = m if isinstance(m, Model) else model_by_name(m)
+            self.servos[i] = Servo(i, mdl, self.start, positions.get(i, 2048.0))
+        self.faults: list[_ActiveFault] = []
+        for f in faults:
+            self.inject(f)
+        self.parser = P.StreamParser()
+        self.packets_seen = 0
+
+    # ---------------------------------------------------------------- faults
+    def inject(self, fault: FaultSpec | str) -> None:
+        """Schedule a fault (`at_s` counts from the emulator's start)."""
+        if isinstance(fault, str):
+            fault = FaultSpec.parse(fault)
+        if fault.kind == "hw-error":
+            hardware_error_bits(fault.params.get("bits", "overload"))  # validate now, not at at_s
+        self.faults.append(_ActiveFault(fault))
+
+    def clear_faults(self) -> None:
+        self.faults.clear()
+
+    def _active(self, now: float, servo_id: int, kind: str) -> FaultSpec | None:
+        for f in self.faults:
+            if f.spec.actuator_id == servo_id and f.spec.kind == kind and now - self.start >= f.spec.at_s:
+                return f.spec
+        return None
+
+    def _apply_state_faults(self, now: float) -> None:
+        for f in self.faults:
+            if f.applied or now - self.start < f.spec.at_s:
+                continue
+            s = self.servos.get(f.spec.actuator_id)
+            if s is None:
+                f.applied = True
+                continue
+            if f.spec.kind == "hw-error":
+                s.raise_hardware_error(hardware_error_bits(f.spec.params.get("bits", "overload")))
+            elif f.spec.kind == "over-temp":
+                s.table[146] = min(255, s.get("temperature_limit") + int(f.spec.params.get("by", 5)))
+                s.raise_hardware_error(1 << 2)
+            f.applied = True
+
+    def _present(self, now: float, servo_id: int) -> Servo | None:
+        """The servo if it is on the bus (not unplugged) at `now`."""
+        s = self.servos.get(servo_id)
+        if s is None or self._active(now, servo_id, "unplug"):
+            return None
+        return s
+
+    # ---------------------------------------------------------------- replies
+    def _reply(self, now: float, s: Servo, error: int, params: bytes = b"", *, level_needed: int = 2) -> list[tuple[float, bytes]]:
+        if s.table[68] < level_needed or self._active(now, s.id, "no-reply"):
+            return []
+        delay = s.table[9] * 2e-6
+        d = self._active(now, s.id, "delay")
+        if d:
+            delay += float(d.params.get("ms", 5.0)) * 1e-3
+        reply_id = s.id
+        w = self._active(now, s.id, "wrong-id")
+        if w:
+            reply_id = int(w.params.get("as", (s.id + 100) % 253))
+        bad = self._active(now, s.id, "bad-crc") is not None
+        return [(delay, P.status(reply_id, s.status_error(error), params, corrupt_crc=bad))]
+
+    def feed(self, data: bytes, now: float | None = None) -> list[tuple[float, bytes]]:
+        """Parse bytes from the master; returns replies as (delay before sending in s, bytes)."""
+        now = self.clock() if now is None else now
+        out: list[tuple[float, bytes]] = []
+        for item in self.parser.feed(data, now):
+            self._apply_state_faults(now)
+            for s in self.servos.values():
+                s.update(now)
+            if isinstance(item, P.BadCrc):
+                s = self._present(now, item.id)
+                if s is not None and item.id != P.BROADCAST_ID:
+                    out += self._reply(now, s, P.ERR_CRC, level_needed=1)
+                continue
+            self.packets_seen += 1
+            try:
+                out += self._handle(now, item)
+            except (IndexError, ValueError):
+                # Malformed parameters: addressed servo reports a length error, broadcast is dropped.
+                s = self._present(now, item.id)
+                if s is not None:
+                    out += self._reply(now, s, P.ERR_DATA_LENGTH)
+        return out
+
+    def _handle(self, now: float, pkt: P.Packet) -> list[tuple[float, bytes]]:
+        inst, prm, pid = pkt.instruction, pkt.params, pkt.id
+        bcast = pid == P.BROADCAST_ID
+        if inst == P.INST_STATUS:
+            return []  # another device's status: servos ignore it
+        if inst == P.INST_PING:
+            targets = sorted(self.servos) if bcast else [pid]
+            out = []
+            for i in targets:
+                s = self._present(now, i)
+                if s is not None:
+                    out += self._reply(now, s, 0, s.table[0:2] + s.table[6:7], level_needed=0)
+            return out
+        if inst in (P.INST_SYNC_READ, P.INST_FAST_SYNC_READ, P.INST_SYNC_WRITE, P.INST_BULK_READ, P.INST_BULK_WRITE):
+            if not bcast:
+                s = self._present(now, pid)
+                return self._reply(now, s, P.ERR_INSTRUCTION) if s else []
+            return self._handle_group(now, inst, prm)
+        if inst == P.INST_ACTION:
+            for i in (sorted(self.servos) if bcast else [pid]):
+                s = self._present(now, i)
+                if s is not None and s.registered:
+                    addr, data = s.registered
+                    s.registered = None
+                    s.table[69] = 0
+                    s.write(addr, data)
+            return []  # the SDK does not wait for a status after ACTION
+        targets = sorted(self.servos) if bcast else [pid]
+        out = []
+        for i in targets:
+            s = self._present(now, i)
+            if s is None:
+                continue
+            r = self._unicast(now, s, inst, prm)
+            if not bcast:
+                out += r
+        return out
+
+    def _unicast(self, now: float, s: Servo, inst: int, prm: bytes) -> list[tuple[float, bytes]]:
+        if inst == P.INST_READ:
+            if len(prm) != 4:
+                return self._reply(now, s, P.ERR_DATA_LENGTH, level_needed=1)
+            addr, length = int.from_bytes(prm[0:2], "little"), int.from_bytes(prm[2:4], "little")
+            err, data = s.read(addr, length)
+            return self._reply(now, s, err, data, level_needed=1)
+        if inst in (P.INST_WRITE, P.INST_REG_WRITE):
+            if len(prm) < 3:
+                return self._reply(now, s, P.ERR_DATA_LENGTH)
+            addr = int.from_bytes(prm[0:2], "little")
+            if inst == P.INST_REG_WRITE:
+                if addr + len(prm) - 2 > s.model.table_size:
+                    return self._reply(now, s, P.ERR_ACCESS)
+                s.registered = (addr, bytes(prm[2:]))
+                s.table[69] = 1
+                return self._reply(now, s, 0)
+            return self._reply(now, s, s.write(addr, bytes(prm[2:])))
+        if inst == P.INST_REBOOT:
+            r = self._reply(now, s, 0)
+            s.reboot()
+            return r
+        if inst == P.INST_FACTORY_RESET:
+            option = prm[0] if prm else 0xFF
+            r = self._reply(now, s, s.factory_reset(option))
+            return r
+        return self._reply(now, s, P.ERR_INSTRUCTION)
+
+    def _handle_group(self, now: float, inst: int, prm: bytes) -> list[tuple[float, bytes]]:
+        out: list[tuple[float, bytes]] = []
+        if inst in (P.INST_SYNC_READ, P.INST_FAST_SYNC_READ, P.INST_SYNC_WRITE):
+            if len(prm) < 4:
+                return []
+            addr, length = int.from_bytes(prm[0:2], "little"), int.from_bytes(prm[2:4], "little")
+            rest = prm[4:]
+            if inst == P.INST_SYNC_WRITE:
+                step = 1 + length
+                if length < 1 or len(rest) % step:
+                    return []
+                for k in range(0, len(rest), step):
+                    s = self._present(now, rest[k])
+                    if s is not None:
+                        s.write(addr, bytes(rest[k + 1 : k + step]))
+                return []
+            if inst == P.INST_SYNC_READ:
+                # replies in the requested ID order, as the servos chain on a real bus
+                for i in rest:
+                    s = self._present(now, i)
+                    if s is not None:
+                        err, data = s.read(addr, length)
+                        out += self._reply(now, s, err, data, level_needed=1)
+                return out
+            return self._fast_sync_read(now, addr, length, list(rest))
+        if inst == P.INST_BULK_READ:
+            if len(prm) % 5:
+                return []
+            for k in range(0, len(prm), 5):
+                s = self._present(now, prm[k])
+                if s is not None:
+                    a, n = int.from_bytes(prm[k + 1 : k + 3], "little"), int.from_bytes(prm[k + 3 : k + 5], "little")
+                    err, data = s.read(a, n)
+                    out += self._reply(now, s, err, data, level_needed=1)
+            return out
+        if inst == P.INST_BULK_WRITE:
+            k = 0
+            while k + 5 <= len(prm):
+                i, a, n = prm[k], int.from_bytes(prm[k + 1 : k + 3], "little"), int.from_bytes(prm[k + 3 : k + 5], "little")
+                chunk = bytes(prm[k + 5 : k + 5 + n])
+                if len(chunk) != n:
+                    break
+                s = self._present(now, i)
+                if s is not None:
+                    s.write(a, chunk)
+                k += 5 + n
+            return []
+        return []
+
+    def _fast_sync_read(self, now: float, addr: int, length: int, ids: list[int]) -> list[tuple[float, bytes]]:
+        """One status packet (ID 0xFE) carrying [error, id, data, crc] per servo, in request order.
+
+        Every servo appends its block to the packet the previous one started; a block's CRC is
+        the CRC of the packet so far, so the last one is the packet's CRC. A servo that is
+        missing or silenced truncates the chain there, as on a real bus.
+        """
+        blocks: list[tuple[Servo, int, bytes]] = []
+        delay = 0.0
+        for i in ids:
+            s = self._present(now, i)
+            if s is None or s.table[68] < 1 or self._active(now, i, "no-reply"):
+                break
+            err, data = s.read(addr, length)
+            if len(data) != length:
+                break
+            d = self._active(now, i, "delay")
+            delay += s.table[9] * 2e-6 if not blocks else 0.0
+            if d:
+                delay += float(d.params.get("ms", 5.0)) * 1e-3
+            blocks.append((s, err, data))
+        if not blocks:
+            return []
+        n = len(ids)
+        length_field = 1 + (length + 4) * n  # as announced for the full chain
+        raw = bytearray(P.HEADER) + bytes([P.BROADCAST_ID, length_field & 0xFF, length_field >> 8, P.INST_STATUS])
+        bad = False
+        for k, (s, err, data) in enumerate(blocks):
+            raw += bytes([s.status_error(err), s.id]) + data
+            bad = bad or self._active(now, s.id, "bad-crc") is not None
+            crc = P.crc16(P.HEADER + bytes(raw[4:7]) + P.stuff(raw[7:]))
+            if bad:
+                crc ^= 0xFFFF
+            raw += bytes([crc & 0xFF, crc >> 8])
+        if len(blocks) == n:
+            # stuff the body and recompute the length and final CRC over the stuffed bytes
+            body = P.stuff(raw[7:-2])
+            lf = len(body) + 2
+            pkt = bytearray(P.HEADER) + bytes([P.BROADCAST_ID, lf & 0xFF, lf >> 8]) + body
+            crc = P.crc16(pkt) ^ (0xFFFF if bad else 0)
+            pkt += bytes([crc & 0xFF, crc >> 8])
+            return [(delay, bytes(pkt))]
+        return [(delay, bytes(raw))]  # truncated chain: the master times out on it
+
+
+# --------------------------------------------------------------------------- pty server
+def _open_pty() -> tuple[int, int, str]:
+    master, slave = os.openpty()
+    # raw mode: no echo, no line editing, no CR/LF translation (bytes 0x0D/0x0A/0x03 pass through)
+    tty.setraw(slave)
+    tty.setraw(master)
+    return master, slave, os.ttyname(slave)
+
+
+def _serve(emu: Emulator, master: int, stop_fds: Sequence[int], on_control=None) -> None:
+    """Serve packets on the pty master until one of `stop_fds` is readable and says stop."""
+    fds = [master, *stop_fds]
+    while True:
+        try:
+            ready, _, _ = select.select(fds, [], [], 0.5)
+        except InterruptedError:
+            continue
+        for fd in ready:
+            if fd == master:
+                try:
+                    data = os.read(master, 4096)
+                except OSError:
+                    # EIO happens only when no slave fd is open; we keep one, so this is transient
+                    time.sleep(0.001)
+                    continue
+                for delay, reply in emu.feed(data):
+                    if delay > 0:
+                        _precise_sleep(delay)
+                    os.write(master, reply)
+            else:
+                if on_control is None or not on_control(fd):
+                    return
+
+
+def _precise_sleep(seconds: float) -> None:
+    """Sleep with sub-millisecond precision (return delay times are microseconds)."""
+    end = time.perf_counter() + seconds
+    if seconds > 0.002:
+        time.sleep(seconds - 0.001)
+    while time.perf_counter() < end:
+        pass
+
+
+def _child_main(fd: int) -> None:
+    """Entry point of the emulator process: settings arrive on the control connection `fd`."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    conn = Connection(fd)
+    servos, model, faults, positions = conn.recv()
+    emu = Emulator(servos, model=model, faults=faults, positions=positions)
+    master, slave, path = _open_pty()
+    conn.send(path)
+
+    def on_control(fd: int) -> bool:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return False
+        return _control(emu, msg, conn.send)
+
+    try:
+        _serve(emu, master, [conn.fileno()], on_control)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def _control(emu: Emulator, msg: tuple, reply) -> bool:
+    """Commands of the twin's control channel; returns False for stop."""
+    op = msg[0]
+    if op == "stop":
+        reply(None)
+        return False
+    try:
+        if op == "inject":
+            emu.inject(msg[1])
+            reply(None)
+        elif op == "clear_faults":
+            emu.clear_faults()
+            reply(None)
+        elif op == "get":
+            s = emu.servos[msg[1]]
+            s.update(emu.clock())
+            reply(s.get(msg[2]))
+        elif op == "set":
+            emu.servos[msg[1]].set(msg[2], msg[3])
+            reply(None)
+        elif op == "table":
+            reply(bytes(emu.servos[msg[1]].table))
+        elif op == "packets_seen":
+            reply(emu.packets_seen)
+        else:
+            reply(ValueError(f"unknown control op {op!r}"))
+    except Exception as e:  # sent back and raised in the caller
+        reply(e)
+    return True
+
+
+class DynamixelTwin:
+    """Emulated Dynamixel bus on a pty. Use as a context manager; `bus_params` feed the driver.
+
+    `value(id, name)` / `set_value(id, name, v)` read and write a servo's control table field
+    (raw counts), `inject(fault)` schedules a fault at run time (its `at_s` counts from the
+    twin's start), `table(id)` returns a copy of the whole table.
+    """
+
+    def __init__(self, servos: Mapping[int, str], *, model: str = "XM430-W350", faults: Sequence[FaultSpec] = (),
+                 baud: int = 4_000_000, mode: str = "process", positions: Mapping[int, float] | None = None):
+        if mode not in ("process", "thread"):
+            raise ValueError(f"mode must be 'process' or 'thread', got {mode!r}")
+        self.mode = mode
+        self.baud = baud
+        self._servos = dict(servos)
+        self._model = model
+        self._faults = list(faults)
+        self._positions = dict(positions or {})
+        self._lock = threading.Lock()
+        self.port: str | None = None
+        self._proc = None
+        self._thread = None
+
+    @property
+    def bus_params(self) -> dict:
+        if self.port is None:
+            raise RuntimeError("twin not started")
+        return {"port": self.port, "baud": self.baud}
+
+    def start(self) -> "DynamixelTwin":
+        if self.port is not None:
+            return self
+        if self.mode == "process":
+            # A fresh interpreter (not multiprocessing's spawn, which re-imports the caller's
+            # __main__ and so breaks scripts without a main guard); control over a socketpair.
+            parent_sock, child_sock = socket.socketpair()
+            code = "import sys; from muscleik.sim.dynamixel import _child_main; _child_main(int(sys.argv[1]))"
+            self._proc = subprocess.Popen([sys.executable, "-c", code, str(child_sock.fileno())],
+                                          pass_fds=(child_sock.fileno(),), stdin=subprocess.DEVNULL)
+            child_sock.close()
+            self._conn = Connection(parent_sock.detach())
+            self._conn.send((self._servos, self._model, self._faults, self._positions))
+            if not self._conn.poll(30):
+                self._proc.kill()
+                raise RuntimeError("Dynamixel emulator process did not start")
+            self.port = self._conn.recv()
+        else:
+            self.emulator = Emulator(self._servos, model=self._model, faults=self._faults, positions=self._positions)
+            self._master, self._slave, self.port = _open_pty()
+            self._stop_r, self._stop_w = os.pipe()
+            self._thread = threading.Thread(target=self._thread_main, name="dxl-emulator", daemon=True)
+            self._thread.start()
+        return self
+
+    def _thread_main(self) -> None:
+        try:
+            _serve(self.emulator, self._master, [self._stop_r], lambda fd: False)
+        finally:
+            os.close(self._master)
+            os.close(self._slave)
+
+    def _call(self, *msg):
+        if self.mode == "thread":
+            box = []
+            with self._lock:
+                _control(self.emulator, msg, box.append)
+            result = box[0] if box else None
+        else:
+            with self._lock:
+                self._conn.send(msg)
+                result = self._conn.recv()
+        if isinstance(result, Exception):
+            raise result
+        return result
+
+    def inject(self, fault: FaultSpec | str) -> None:
+        self._call("inject", FaultSpec.parse(fault) if isinstance(fault, str) else fault)
+
+    def clear_faults(self) -> None:
+        self._call("clear_faults")
+
+    def value(self, servo_id: int, name: str) -> int:
+        return self._call("get", servo_id, name)
+
+    def set_value(self, servo_id: int, name: str, value: int) -> None:
+        self._call("set", servo_id, name, value)
+
+    def table(self, servo_id: int) -> bytes:
+        return self._call("table", servo_id)
+
+    def packets_seen(self) -> int:
+        return self._call("packets_seen")
+
+    def close(self) -> None:
+        if self.port is None:
+            return
+        if self.mode == "process":
+            try:
+                with self._lock:
+                    self._conn.send(("stop",))
+                    self._conn.poll(5)
+            except (BrokenPipeError, OSError):
+                pass
+            try:
+                self._proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+            self._conn.close()
+        else:
+            os.write(self._stop_w, b"x")
+            self._thread.join(5)
+            os.close(self._stop_r)
+            os.close(self._stop_w)
+        self.port = None
+
+    def __enter__(self) -> "DynamixelTwin":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def start_twin(actuators: Sequence, faults: Sequence[FaultSpec | str] = (), *, model: str | None = None,
+               baud: int = 4_000_000, mode: str = "process", positions: Mapping[int, float] | None = None,
+               **ignored) -> DynamixelTwin:
+    """Start an emulated bus with one servo per actuator (`ActuatorSpec`s or plain IDs).
+
+    Each servo's model is the actuator's `model` if set, else `model` (default XM430-W350).
+    `positions` gives initial present positions in rad (0 rad = tick 2048). Returns the started twin.
+    """
+    ticks = {i: 2048.0 + r * TICKS_PER_REV / (2 * math.pi) for i, r in (positions or {}).items()}
+    default = model or "XM430-W350"
+    servos: dict[int, str] = {}
+    for a in actuators:
+        aid = a if isinstance(a, int) else a.id
+        m = (None if isinstance(a, int) else a.model) or default
+        if m not in MODELS_BY_NAME:
+            raise ValueError(f"actuator {aid}: unknown Dynamixel model {m!r}; known: {', '.join(sorted(MODELS_BY_NAME))}")
+        servos[aid] = m
+    parsed = [FaultSpec.parse(f) if isinstance(f, str) else f for f in faults]
+    return DynamixelTwin(servos, model=default, faults=parsed, baud=baud, mode=mode, positions=ticks).start()
+
+
+def parse_ids(text: str) -> list[int]:
+    """"1-12", "1,3,5-7" -> sorted IDs."""
+    ids: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "-" in part:
+            a, b = part.split("-", 1)
+            ids.update(range(int(a), int(b) + 1))
+        else:
+            ids.add(int(part))
+    bad = [i for i in ids if not 0 <= i <= P.MAX_ID]
+    if bad:
+        raise ValueError(f"IDs out of range 0..{P.MAX_ID}: {sorted(bad)}")
+    return sorted(ids)
