@@ -8,7 +8,7 @@ rate_hz: 200
 bus:
   driver: dynamixel
   port: /dev/ttyUSB0
-  baudrate: 4000000
+  baud: 4000000
 parking:            # posture the watchdog ramps to when input stops (slightly bent knees)
   knee_angle_r: 0.2
   knee_angle_l: 0.2

@@ -1,0 +1,495 @@
+"""Input sources: scripted trajectories, a gamepad, UDP targets. All produce `Targets`.
+
+One interface (`TargetSource`): `read()` returns the newest `Targets` or None when nothing fresh
+is available (never blocks), `close()` releases the device or socket, `finished` is True once a
+finite source has nothing more to give; an optional `restart()` is called by the loop when the
+rig is ready to follow (scripted sources start their clock there). Sources are opened from a spec string:
+
+- ``trajectory:NAME`` — shipped trajectory (``configs/trajectories/NAME.yaml``) or a YAML path;
+- ``gamepad`` or ``gamepad:/dev/input/eventN`` — Linux evdev gamepad (optional extra `gamepad`);
+- ``udp`` or ``udp:PORT`` — JSON targets on 127.0.0.1 (default port 9870).
+
+Other modules add prefixes with `register_input(prefix, factory)` (e.g. motion-capture
+playback): `factory(argument: str, **options) -> TargetSource`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Protocol
+
+import numpy as np
+
+from muscleik.rig import ConfigError, _Checker, _read_yaml, resolve_config_path
+from muscleik.targets import Targets
+
+Clock = Callable[[], float]
+
+
+class TargetSource(Protocol):
+    """What the loop reads targets from."""
+
+    finished: bool
+
+    def read(self) -> Targets | None:
+        """Newest targets, or None when nothing fresh arrived since the last read. Non-blocking."""
+
+    def close(self) -> None: ...
+
+
+_FACTORIES: dict[str, Callable[..., TargetSource]] = {}
+
+
+def register_input(prefix: str, factory: Callable[..., TargetSource]) -> None:
+    """Make `open_input("PREFIX:ARG")` call `factory("ARG", **options)`."""
+    _FACTORIES[prefix] = factory
+
+
+def available_inputs() -> list[str]:
+    return sorted(_FACTORIES)
+
+
+def open_input(spec: str, **options) -> TargetSource:
+    """Open the input source named by `spec` (see module docstring)."""
+    prefix, _, arg = spec.partition(":")
+    try:
+        factory = _FACTORIES[prefix]
+    except KeyError:
+        raise ValueError(f"unknown input {spec!r}; known prefixes: {', '.join(available_inputs())}") from None
+    return factory(arg, **options)
+
+
+# =========================================================================== trajectory
+@dataclass(frozen=True)
+class Trajectory:
+    """Keyframes: times (s, increasing from 0), pelvis offsets (n, 3) m, optional pelvis
+    roll/pitch/yaw (n, 3) rad; `interpolation` "linear" or "smooth" (cubic ease with zero
+    velocity at every keyframe)."""
+
+    name: str
+    times: np.ndarray
+    pelvis: np.ndarray
+    pelvis_rpy: np.ndarray | None = None
+    interpolation: str = "smooth"
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1])
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """Pelvis offset (m) and rpy (rad or None) at time t (s), held at the ends."""
+        ts = self.times
+        if t <= ts[0]:
+            k, u = 0, 0.0
+        elif t >= ts[-1]:
+            k, u = len(ts) - 2, 1.0
+        else:
+            k = int(np.searchsorted(ts, t, side="right")) - 1
+            u = (t - ts[k]) / (ts[k + 1] - ts[k])
+        if len(ts) == 1:
+            return self.pelvis[0].copy(), None if self.pelvis_rpy is None else self.pelvis_rpy[0].copy()
+        if self.interpolation == "smooth":
+            u = u * u * (3.0 - 2.0 * u)
+        p = self.pelvis[k] + u * (self.pelvis[k + 1] - self.pelvis[k])
+        r = None
+        if self.pelvis_rpy is not None:
+            r = self.pelvis_rpy[k] + u * (self.pelvis_rpy[k + 1] - self.pelvis_rpy[k])
+        return p, r
+
+
+def parse_trajectory(data: Any, file: str = "<trajectory>") -> Trajectory:
+    """Validate a parsed trajectory YAML (keyframes of `t` s and `pelvis` [x, y, z] m)."""
+    c = _Checker(file)
+    d = c.mapping(data, "")
+    c.unknown(d, {"name", "description", "interpolation", "keyframes"}, "")
+    interp = d.get("interpolation", "smooth")
+    if interp not in ("linear", "smooth"):
+        raise c.fail("interpolation", f"expected 'linear' or 'smooth', got {interp!r}")
+    kfs = d.get("keyframes")
+    if not isinstance(kfs, list) or not kfs:
+        raise c.fail("keyframes", "expected a non-empty list")
+    times, pelvis, rpy = [], [], []
+    for k, kf in enumerate(kfs):
+        key = f"keyframes[{k}]"
+        kf = c.mapping(kf, key)
+        c.unknown(kf, {"t", "pelvis", "pelvis_rpy"}, key)
+        if "t" not in kf or "pelvis" not in kf:
+            raise c.fail(key, "needs t and pelvis")
+        t = c.number(kf["t"], f"{key}.t")
+        if times and t <= times[-1]:
+            raise c.fail(f"{key}.t", f"times must increase ({t} after {times[-1]})")
+        if not times and t != 0:
+            raise c.fail(f"{key}.t", "the first keyframe must be at t: 0")
+        times.append(t)
+        for name, out in (("pelvis", pelvis), ("pelvis_rpy", rpy)):
+            if name not in kf:
+                continue
+            v = kf[name]
+            if not isinstance(v, list) or len(v) != 3:
+                raise c.fail(f"{key}.{name}", f"expected [x, y, z], got {v!r}")
+            out.append([c.number(x, f"{key}.{name}[{i}]") for i, x in enumerate(v)])
+    if rpy and len(rpy) != len(times):
+        raise c.fail("keyframes", "pelvis_rpy must be given on every keyframe or none")
+    return Trajectory(str(d.get("name", Path(file).stem)), np.array(times), np.array(pelvis),
+                      np.array(rpy) if rpy else None, interp)
+
+
+def load_trajectory(spec: str | Path) -> Trajectory:
+    """Shipped trajectory by name (e.g. "squat") or a YAML path."""
+    path = resolve_config_path(spec, "trajectories")
+    shown = str(spec) if Path(spec) == path else str(path)
+    return parse_trajectory(_read_yaml(path, shown), shown)
+
+
+class TrajectorySource:
+    """Plays a `Trajectory`; its clock starts at the first `read()`. `finished` after the end
+    (the last keyframe is still returned, so a loop may hold it)."""
+
+    def __init__(self, trajectory: Trajectory, clock: Clock = time.monotonic):
+        self.trajectory = trajectory
+        self.clock = clock
+        self._t0: float | None = None
+        self.finished = False
+
+    def read(self) -> Targets:
+        now = self.clock()
+        if self._t0 is None:
+            self._t0 = now
+        t = now - self._t0
+        p, r = self.trajectory.sample(t)
+        self.finished = t >= self.trajectory.duration
+        return Targets(pelvis_offset=p, pelvis_rpy=r, stamp=now)
+
+    def restart(self) -> None:
+        """Start the trajectory again at t = 0 on the next read (the loop calls this when the
+        rig has reached the start posture)."""
+        self._t0 = None
+        self.finished = False
+
+    def close(self) -> None:
+        pass
+
+
+def _open_trajectory(arg: str, clock: Clock = time.monotonic, **_) -> TrajectorySource:
+    if not arg:
+        raise ValueError("trajectory input needs a name or path: trajectory:squat")
+    return TrajectorySource(load_trajectory(arg), clock)
+
+
+# =========================================================================== gamepad
+# Linux input event codes (include/uapi/linux/input-event-codes.h); a stable kernel ABI, kept
+# here so the mapping works (and is testable) without python-evdev installed.
+EV_KEY, EV_ABS = 1, 3
+EVENT_CODES: dict[str, int] = {
+    "ABS_X": 0x00, "ABS_Y": 0x01, "ABS_Z": 0x02, "ABS_RX": 0x03, "ABS_RY": 0x04, "ABS_RZ": 0x05,
+    "ABS_HAT0X": 0x10, "ABS_HAT0Y": 0x11,
+    "BTN_SOUTH": 0x130, "BTN_EAST": 0x131, "BTN_NORTH": 0x133, "BTN_WEST": 0x134,
+    "BTN_TL": 0x136, "BTN_TR": 0x137, "BTN_TL2": 0x138, "BTN_TR2": 0x139,
+    "BTN_SELECT": 0x13A, "BTN_START": 0x13B, "BTN_MODE": 0x13C,
+}
+
+
+@dataclass(frozen=True)
+class GamepadMapping:
+    """Sticks drive the pelvis target's velocity; buttons enable (dead-man) and e-stop.
+
+    axes: evdev axis name -> (pelvis axis "x"|"y"|"z", sign ±1).
+    dead_zone: fraction of full deflection ignored around centre.
+    speed_mps: pelvis speed at full deflection (m/s) — the speed limit.
+    bounds: pelvis offset box per axis (m).
+    enable_button: held to move (None: always enabled); estop_button: latched e-stop.
+    axis_range: raw (min, max) per axis when the device does not report it.
+    """
+
+    axes: Mapping[str, tuple[str, float]] = field(default_factory=lambda: {
+        "ABS_Y": ("x", -1.0),   # left stick up -> forward
+        "ABS_X": ("y", -1.0),   # left stick left -> left (+y)
+        "ABS_RY": ("z", -1.0),  # right stick up -> up
+    })
+    dead_zone: float = 0.1
+    speed_mps: float = 0.05
+    bounds: Mapping[str, tuple[float, float]] = field(default_factory=lambda: {
+        "x": (-0.08, 0.08), "y": (-0.08, 0.08), "z": (-0.30, 0.02)})
+    enable_button: str | None = "BTN_TR"
+    estop_button: str = "BTN_EAST"
+    axis_range: tuple[int, int] = (-32768, 32767)
+
+    def __post_init__(self):
+        for name, (axis, sign) in self.axes.items():
+            if name not in EVENT_CODES or not name.startswith("ABS_"):
+                raise ValueError(f"gamepad mapping: unknown axis {name!r}")
+            if axis not in ("x", "y", "z"):
+                raise ValueError(f"gamepad mapping: {name} -> {axis!r}: expected x, y or z")
+        for b in (self.enable_button, self.estop_button):
+            if b is not None and (b not in EVENT_CODES or not b.startswith("BTN_")):
+                raise ValueError(f"gamepad mapping: unknown button {b!r}")
+        if not 0 <= self.dead_zone < 1:
+            raise ValueError("gamepad mapping: dead_zone must be in [0, 1)")
+        if not self.speed_mps > 0:
+            raise ValueError("gamepad mapping: speed_mps must be > 0")
+
+
+class GamepadMapper:
+    """Pure state machine: raw events in (`handle`), integrated pelvis targets out (`targets`).
+
+    The reader thread feeds it; tests feed it synthetic (type, code, value) events.
+    """
+
+    _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
+
+    def __init__(self, mapping: GamepadMapping = GamepadMapping(),
+                 ranges: Mapping[int, tuple[int, int]] | None = None):
+        self.mapping = mapping
+        self._codes = {EVENT_CODES[n]: (self._AXIS_INDEX[a], float(s)) for n, (a, s) in mapping.axes.items()}
+        self._ranges = dict(ranges or {})
+        self._deflection = np.zeros(3)      # per pelvis axis, in [-1, 1] after the dead zone
+        self._raw: dict[int, float] = {}
+        self.offset = np.zeros(3)
+        self.enabled = mapping.enable_button is None
+        self.estop = False
+        self._last_t: float | None = None
+        self._lo = np.array([mapping.bounds.get(a, (-np.inf, np.inf))[0] for a in "xyz"])
+        self._hi = np.array([mapping.bounds.get(a, (-np.inf, np.inf))[1] for a in "xyz"])
+
+    def normalise(self, code: int, value: float) -> float:
+        """Raw axis value -> deflection in [-1, 1] with the dead zone removed (rescaled so the
+        output is continuous at the dead-zone edge)."""
+        lo, hi = self._ranges.get(code, self.mapping.axis_range)
+        mid, half = (hi + lo) / 2.0, (hi - lo) / 2.0
+        x = float(np.clip((value - mid) / half, -1.0, 1.0)) if half > 0 else 0.0
+        dz = self.mapping.dead_zone
+        if abs(x) <= dz:
+            return 0.0
+        return math.copysign((abs(x) - dz) / (1.0 - dz), x)
+
+    def handle(self, ev_type: int, code: int, value: int, t: float) -> None:
+        """Apply one input event at time t (s). Motion so far is integrated first."""
+        self.advance(t)
+        if ev_type == EV_ABS and code in self._codes:
+            self._raw[code] = self.normalise(code, value)
+            self._deflection[:] = 0.0
+            for c, (idx, sign) in self._codes.items():
+                self._deflection[idx] += sign * self._raw.get(c, 0.0)
+            np.clip(self._deflection, -1.0, 1.0, out=self._deflection)
+        elif ev_type == EV_KEY:
+            m = self.mapping
+            if code == EVENT_CODES[m.estop_button] and value:
+                self.estop = True  # latched: an e-stop is not undone by releasing the button
+            elif m.enable_button is not None and code == EVENT_CODES[m.enable_button]:
+                self.enabled = bool(value)
+
+    def advance(self, t: float) -> None:
+        """Integrate the pelvis offset up to time t (s): v = deflection × speed, when enabled."""
+        if self._last_t is not None and t > self._last_t and self.enabled and not self.estop:
+            dt = t - self._last_t
+            self.offset = np.clip(self.offset + self._deflection * self.mapping.speed_mps * dt, self._lo, self._hi)
+        self._last_t = t if self._last_t is None else max(self._last_t, t)
+
+    def targets(self, t: float) -> Targets:
+        self.advance(t)
+        return Targets(pelvis_offset=self.offset.copy(), stamp=t, enable=self.enabled, estop=self.estop)
+
+
+class GamepadSource:
+    """A gamepad read by python-evdev in a daemon thread. `read()` returns None once the device
+    is gone (so the loop's watchdog holds, then parks)."""
+
+    def __init__(self, device: str | None = None, mapping: GamepadMapping = GamepadMapping(),
+                 clock: Clock = time.monotonic):
+        try:
+            import evdev
+        except ImportError:
+            raise RuntimeError("the gamepad input needs python-evdev: pip install 'muscleik[gamepad]'") from None
+        if device is None:
+            device = self._find_gamepad(evdev)
+        self.device = evdev.InputDevice(device)
+        ranges = {}
+        for code in (EVENT_CODES[n] for n in mapping.axes):
+            try:
+                info = self.device.absinfo(code)
+                ranges[code] = (info.min, info.max)
+            except Exception:  # the device lacks this axis; the mapping default applies
+                pass
+        self.clock = clock
+        self.mapper = GamepadMapper(mapping, ranges)
+        self._lock = threading.Lock()
+        self._alive = True
+        self.finished = False
+        self._thread = threading.Thread(target=self._run, name="gamepad", daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _find_gamepad(evdev) -> str:
+        for path in evdev.list_devices():
+            caps = evdev.InputDevice(path).capabilities()
+            if EVENT_CODES["BTN_SOUTH"] in caps.get(EV_KEY, []) and caps.get(EV_ABS):
+                return path
+        raise RuntimeError("no gamepad found under /dev/input (give gamepad:/dev/input/eventN)")
+
+    def _run(self) -> None:
+        try:
+            for ev in self.device.read_loop():
+                with self._lock:
+                    self.mapper.handle(ev.type, ev.code, ev.value, self.clock())
+        except OSError:
+            pass  # unplugged: read() goes stale
+        finally:
+            self._alive = False
+
+    def read(self) -> Targets | None:
+        if not self._alive:
+            return None
+        with self._lock:
+            return self.mapper.targets(self.clock())
+
+    def close(self) -> None:
+        try:
+            self.device.close()
+        except Exception:
+            pass
+
+
+def _open_gamepad(arg: str, mapping: GamepadMapping | None = None, **_) -> GamepadSource:
+    return GamepadSource(arg or None, mapping or GamepadMapping())
+
+
+# =========================================================================== UDP
+UDP_DEFAULT_PORT = 9870
+UDP_MAX_BYTES = 2048
+UDP_MAX_OFFSET_M = 0.5
+_UDP_KEYS = {"pelvis", "pelvis_rpy", "feet", "enable", "estop", "seq"}
+
+
+class BadMessage(ValueError):
+    """A UDP datagram that is not a valid targets message."""
+
+
+def parse_udp_message(payload: bytes, stamp: float) -> Targets:
+    """Validate one JSON datagram and build `Targets`. Raises BadMessage.
+
+    Format: ``{"pelvis": [x, y, z] (m, null = free axis), "pelvis_rpy": [r, p, y] (rad),
+    "feet": {"left"|"right": [x, y, z]}, "enable": bool, "estop": bool, "seq": int}``;
+    only "pelvis" is required. |pelvis| components are limited to 0.5 m.
+    """
+    if len(payload) > UDP_MAX_BYTES:
+        raise BadMessage(f"too large ({len(payload)} > {UDP_MAX_BYTES} bytes)")
+    try:
+        msg = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise BadMessage(f"not JSON: {e}") from None
+    if not isinstance(msg, dict):
+        raise BadMessage("expected a JSON object")
+    extra = set(msg) - _UDP_KEYS
+    if extra:
+        raise BadMessage(f"unknown keys {sorted(extra)}")
+    if "pelvis" not in msg:
+        raise BadMessage("missing 'pelvis'")
+
+    def vec3(v, name, allow_null):
+        if not isinstance(v, list) or len(v) != 3:
+            raise BadMessage(f"{name}: expected 3 numbers")
+        out = []
+        for x in v:
+            if x is None and allow_null:
+                out.append(math.nan)
+            elif isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+                raise BadMessage(f"{name}: expected finite numbers, got {x!r}")
+            else:
+                out.append(float(x))
+        return np.array(out)
+
+    pelvis = vec3(msg["pelvis"], "pelvis", True)
+    if np.all(np.isnan(pelvis)):
+        raise BadMessage("pelvis: every axis free")
+    if np.nanmax(np.abs(pelvis)) > UDP_MAX_OFFSET_M:
+        raise BadMessage(f"pelvis: offset beyond {UDP_MAX_OFFSET_M} m")
+    rpy = None if msg.get("pelvis_rpy") is None else vec3(msg["pelvis_rpy"], "pelvis_rpy", False)
+    if rpy is not None and np.max(np.abs(rpy)) > math.pi:
+        raise BadMessage("pelvis_rpy: beyond pi")
+    feet = None
+    if msg.get("feet") is not None:
+        if not isinstance(msg["feet"], dict) or set(msg["feet"]) - {"left", "right"}:
+            raise BadMessage("feet: expected {'left': [...], 'right': [...]}")
+        feet = {k: vec3(v, f"feet.{k}", False) for k, v in msg["feet"].items()}
+    flags = {}
+    for k in ("enable", "estop"):
+        if k in msg:
+            if not isinstance(msg[k], bool):
+                raise BadMessage(f"{k}: expected true/false")
+            flags[k] = msg[k]
+    if "seq" in msg and (isinstance(msg["seq"], bool) or not isinstance(msg["seq"], int)):
+        raise BadMessage("seq: expected an integer")
+    return Targets(pelvis_offset=pelvis, pelvis_rpy=rpy, feet=feet, stamp=stamp, **flags)
+
+
+class UdpSource:
+    """JSON targets on a UDP socket bound to loopback. `read()` drains the socket and returns the
+    newest valid message (None if none arrived). `bad_messages` counts rejected datagrams,
+    `bad_reasons` keeps the last few reasons; a message with a `seq` not above the last one is
+    dropped as out of order."""
+
+    def __init__(self, port: int = UDP_DEFAULT_PORT, host: str = "127.0.0.1", clock: Clock = time.monotonic):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, port))
+        self.sock.setblocking(False)
+        self.address = self.sock.getsockname()
+        self.clock = clock
+        self.received = 0
+        self.bad_messages = 0
+        self.out_of_order = 0
+        self.bad_reasons: list[str] = []
+        self._last_seq: int | None = None
+        self._estop = False
+        self.finished = False
+
+    def read(self) -> Targets | None:
+        latest = None
+        while True:
+            try:
+                # one byte over the limit tells an oversized datagram from one exactly at it
+                payload = self.sock.recv(UDP_MAX_BYTES + 1)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            self.received += 1
+            try:
+                t = parse_udp_message(payload, self.clock())
+                seq = json.loads(payload).get("seq")
+            except BadMessage as e:
+                self.bad_messages += 1
+                self.bad_reasons = (self.bad_reasons + [str(e)])[-10:]
+                continue
+            if seq is not None:
+                if self._last_seq is not None and seq <= self._last_seq:
+                    self.out_of_order += 1
+                    continue
+                self._last_seq = seq
+            self._estop = self._estop or t.estop
+            latest = t
+        if latest is not None and self._estop and not latest.estop:
+            latest = Targets(latest.pelvis_offset, latest.pelvis_rpy, latest.feet, latest.stamp, latest.enable, True)
+        return latest
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _open_udp(arg: str, host: str = "127.0.0.1", **_) -> UdpSource:
+    try:
+        port = int(arg) if arg else UDP_DEFAULT_PORT
+    except ValueError:
+        raise ValueError(f"udp input: port must be a number, got {arg!r}") from None
+    return UdpSource(port, host)
+
+
+register_input("trajectory", _open_trajectory)
+register_input("gamepad", _open_gamepad)
+register_input("udp", _open_udp)
+

@@ -1,0 +1,358 @@
+"""The fixed-rate control loop: input -> IK step -> rig mapping -> safety -> bus -> record.
+
+One tick (default 200 Hz): read the newest targets from the input, step the posture solver
+(warm start), map the posture to rig joints, pass it through the `SafetyFilter` (NaN guard,
+limits, rate limit, watchdog, e-stop), write the goal positions in one bus transaction, read the
+measured state back, append a row to the recording.
+
+Start-up: refuse when torque is already on (unless `allow_torque_on`) or a joint is outside its
+limits; set every goal to the present position before enabling torque; ramp slowly to the
+solver's start posture before following the input. Stop: duration reached, a finite input
+finished, the input's e-stop, SIGINT or SIGTERM — torque is then disabled. A `BusError` stops
+commanding at once, disables torque on what still answers and is reported with the actuator ID.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from muscleik.drivers import Bus, BusError
+from muscleik.inputs import TargetSource
+from muscleik.rig import RigConfig
+from muscleik.safety import SafetyFilter, SafetyLimits
+from muscleik.targets import PostureSolver, Targets
+
+
+class StartupError(Exception):
+    """The loop refused to start (torque already on, joint outside its limits...)."""
+
+    def __init__(self, message: str, actuator_id: int | None = None):
+        super().__init__(message)
+        self.actuator_id = actuator_id
+
+
+@dataclass
+class LoopOptions:
+    """rate_hz None = the rig's rate; duration_s None = until the input finishes or a stop;
+    watchdog thresholds hold_after_s / park_after_s (s); startup_speed and park_speed as
+    fractions of the velocity limits; limit_tolerance (rad) how far outside its limits a joint
+    may rest at start; record: CSV path or None; flush_every: ticks between flushes."""
+
+    rate_hz: float | None = None
+    duration_s: float | None = None
+    hold_after_s: float = 0.1
+    park_after_s: float = 1.0
+    startup_speed: float = 0.2
+    park_speed: float = 0.2
+    startup_timeout_s: float = 30.0
+    limit_tolerance: float = 0.05
+    allow_torque_on: bool = False
+    record: Path | str | None = None
+    flush_every: int = 1
+    handle_signals: bool = True
+
+
+class Recorder:
+    """CSV recording, one row per tick, flushed every `flush_every` rows so that a killed
+    process leaves a readable file (at most the unflushed rows lost). Each row is written with
+    a single write call, so a kill leaves whole lines."""
+
+    def __init__(self, path: Path, columns: list[str], flush_every: int = 1):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "w", buffering=1 << 16)
+        self._f.write(",".join(columns) + "\n")
+        self._f.flush()
+        self._n = 0
+        self.flush_every = max(1, int(flush_every))
+
+    def write(self, first: list[str], values: np.ndarray) -> None:
+        self._f.write(",".join(first) + "," + ",".join(map(_fmt, values)) + "\n")
+        self._n += 1
+        if self._n % self.flush_every == 0:
+            self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            self._f.close()
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def _percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"median": math.nan, "p99": math.nan, "max": math.nan}
+    a = np.asarray(values)
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+class ControlLoop:
+    """Runs one session on an unopened `bus` (the loop opens and closes it)."""
+
+    def __init__(self, rig: RigConfig, bus: Bus, solver: PostureSolver, source: TargetSource,
+                 options: LoopOptions | None = None):
+        self.rig = rig
+        self.bus = bus
+        self.solver = solver
+        self.source = source
+        self.options = options or LoopOptions()
+        self.rate_hz = float(self.options.rate_hz or rig.rate_hz)
+        if not self.rate_hz > 0:
+            raise ValueError("rate_hz must be > 0")
+        self.period = 1.0 / self.rate_hz
+        if set(bus.ids) != set(rig.ids):
+            raise ValueError(f"bus actuators {sorted(bus.ids)} differ from the rig's {sorted(rig.ids)}")
+        self.safety = SafetyFilter(SafetyLimits.from_rig(rig), self.period,
+                                   hold_after_s=self.options.hold_after_s,
+                                   park_after_s=self.options.park_after_s,
+                                   startup_speed=self.options.startup_speed,
+                                   park_speed=self.options.park_speed)
+        # bus order -> rig order (they normally coincide)
+        self._to_bus = np.array([rig.ids.index(i) for i in bus.ids])
+        self._stop_reason: str | None = None
+        self.faults: list[dict[str, Any]] = []
+
+    # ------------------------------------------------------------------ control
+    def request_stop(self, reason: str) -> None:
+        """Stop at the next tick with torque off (safe from signal handlers and other threads)."""
+        self._stop_reason = self._stop_reason or reason
+        self.safety.trigger_estop()
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.request_stop(signal.Signals(signum).name)
+
+    def _fault(self, t0: float, kind: str, message: str, actuator_id: int | None) -> None:
+        self.faults.append({"time_s": round(time.perf_counter() - t0, 6), "actuator_id": actuator_id,
+                            "kind": kind, "message": message})
+
+    def _rig_order(self, state) -> np.ndarray:
+        idx = [state.ids.index(i) for i in self.rig.ids]
+        return np.asarray(state.position, float)[idx]
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> dict[str, Any]:
+        """Run until a stop condition; returns the statistics dict (see module docstring)."""
+        opts = self.options
+        installed: dict[int, Any] = {}
+        t0 = time.perf_counter()
+        tick_ms: list[float] = []
+        ik_ms: list[float] = []
+        stats: dict[str, Any] = {"ticks": 0, "overruns": 0, "modes": {}, "rejected_postures": 0,
+                                 "solver_errors": 0, "max_tracking_error_rad": 0.0}
+        recorder: Recorder | None = None
+        opened = False
+        torque_off = False
+        unreachable: list[int] = []
+        elapsed = 0.0
+        try:
+            self.bus.open()
+            opened = True
+            # installed after open() so that they sit above any handler the driver installs
+            # (a driver's handler would do bus I/O in the middle of the loop's transaction)
+            if opts.handle_signals and threading.current_thread() is threading.main_thread():
+                for s in (signal.SIGINT, signal.SIGTERM):
+                    installed[s] = signal.signal(s, self._on_signal)
+            present = self._startup()
+            if opts.record:
+                recorder = Recorder(Path(opts.record), self._columns(), opts.flush_every)
+            elapsed = self._ticks(present, t0, stats, tick_ms, ik_ms, recorder)
+        except StartupError as e:
+            self._stop_reason = "startup refused"
+            self._fault(t0, "startup", str(e), e.actuator_id)
+        except BusError as e:
+            self._stop_reason = "fault"
+            self._fault(t0, e.kind, e.message, e.actuator_id)
+        finally:
+            for s, h in installed.items():
+                signal.signal(s, h)
+            if opened:
+                try:
+                    unreachable = list(self.bus.disable_torque())
+                    torque_off = not unreachable
+                except BusError as e:
+                    self._fault(t0, e.kind, f"disable_torque: {e.message}", e.actuator_id)
+                try:
+                    self.bus.close()
+                except Exception as e:  # close must not hide the run's result
+                    self._fault(t0, "close", str(e), None)
+            if recorder:
+                recorder.close()
+            try:
+                self.source.close()
+            except Exception:
+                pass
+
+        ticks = stats["ticks"]
+        stats.update({
+            "rate_hz": ticks / elapsed if elapsed > 0 else 0.0,
+            "target_rate_hz": self.rate_hz,
+            "tick_ms": _percentiles(tick_ms),
+            "ik_ms": {k: v for k, v in _percentiles(ik_ms).items() if k != "max"},
+            "faults": self.faults,
+            "torque_off_at_exit": torque_off,
+            "unreachable_at_exit": unreachable,
+            "stop_reason": self._stop_reason or "unknown",
+            "record": str(opts.record) if opts.record else None,
+        })
+        return stats
+
+    def _startup(self) -> np.ndarray:
+        """Start-up checks and torque on; returns the present joint angles (rad, rig order)."""
+        enabled = self.bus.torque_enabled()
+        on = sorted(i for i, v in enabled.items() if v)
+        if on and not self.options.allow_torque_on:
+            raise StartupError(f"torque is already on for actuators {on}; refusing to take over a "
+                               f"rig that something else is holding (allow_torque_on to override)", on[0])
+        if not on:
+            self.bus.configure()  # mode/limit registers are writable only with torque off
+        q = self.rig.from_actuators(self._rig_order(self.bus.read_state()))
+        bad = self.safety.outside_limits(q, self.options.limit_tolerance)
+        if bad:
+            j = self.rig.joints[bad[0]]
+            raise StartupError(f"joint {j.name} is at {q[bad[0]]:.3f} rad, outside its limits "
+                               f"[{j.min_rad}, {j.max_rad}]; move it inside by hand", j.actuator_id)
+        self.safety.reset(q)
+        self.bus.sync_goal_to_present()
+        self.bus.enable_torque()
+        return q
+
+    def _columns(self) -> list[str]:
+        cols = ["t_s", "mode", "target_x", "target_y", "target_z"]
+        for j in self.rig.joints:
+            cols += [f"{j.name}.ik", f"{j.name}.cmd", f"{j.name}.act_cmd", f"{j.name}.pos",
+                     f"{j.name}.act_pos", f"{j.name}.vel", f"{j.name}.effort", f"{j.name}.error"]
+        return cols
+
+    def _ticks(self, present, t0, stats, tick_ms, ik_ms, recorder) -> float:
+        opts = self.options
+        rig = self.rig
+        n = len(rig.joints)
+        period = self.period
+        start = self.solver.reset()
+        desired0 = rig.joint_vector(start.joints, default=present)
+        starting = True
+        last_targets: Targets | None = None
+        last_fresh: float | None = None
+        track_t0: float | None = None
+        row = np.empty(3 + 8 * n)
+        modes = stats["modes"]
+        loop_t0 = time.perf_counter()
+        next_t = loop_t0
+        startup_deadline = loop_t0 + opts.startup_timeout_s
+        while True:
+            now = time.perf_counter()
+            # ------------------------------------------------ stop conditions
+            if self._stop_reason is None:
+                if opts.duration_s is not None and now - loop_t0 >= opts.duration_s:
+                    self._stop_reason = "duration"
+                elif not starting and opts.duration_s is None and getattr(self.source, "finished", False):
+                    self._stop_reason = "input finished"
+                elif starting and now > startup_deadline:
+                    raise StartupError(f"start-up ramp did not reach the start posture in "
+                                       f"{opts.startup_timeout_s} s")
+            if self._stop_reason is not None:
+                break  # torque goes off in run()'s finally
+            # ------------------------------------------------ input + IK
+            targets = None
+            desired = None
+            estop = False
+            if starting:
+                desired = desired0
+                age = 0.0
+                # read for the e-stop only; scripted inputs restart their clock when tracking starts
+                t_in = self.source.read()
+                estop = bool(t_in is not None and t_in.estop)
+            else:
+                t_in = self.source.read()
+                if t_in is not None:
+                    estop = t_in.estop
+                    if t_in.enable and t_in.is_finite():
+                        last_targets, last_fresh = t_in, now
+                    elif not t_in.is_finite():
+                        stats["rejected_postures"] += 1
+                age = math.inf if last_fresh is None else now - last_fresh
+                targets = last_targets
+                if targets is not None and age <= opts.hold_after_s and not estop:
+                    s0 = time.perf_counter()
+                    try:
+                        res = self.solver.step(targets)
+                        desired = rig.joint_vector(res.joints, default=self.safety.last_command)
+                    except Exception:  # a failing solver step is a rejected posture: hold, then park
+                        stats["solver_errors"] += 1
+                        desired = None
+                    ik_ms.append((time.perf_counter() - s0) * 1e3)
+            # ------------------------------------------------ safety
+            out = self.safety.step(desired, age, estop=estop)
+            if out.rejected:
+                stats["rejected_postures"] += 1
+            modes[out.mode] = modes.get(out.mode, 0) + 1
+            if out.command is None:
+                self._stop_reason = self._stop_reason or "estop"
+                break
+            # ------------------------------------------------ bus
+            cmd_act = rig.to_actuators(out.command)
+            try:
+                self.bus.write_positions(cmd_act[self._to_bus])
+                state = self.bus.read_state()
+            except BusError as e:
+                self._stop_reason = "fault"
+                self._fault(t0, e.kind, e.message, e.actuator_id)
+                break
+            idx = [state.ids.index(i) for i in rig.ids]
+            act_pos = np.asarray(state.position, float)[idx]
+            q = rig.from_actuators(act_pos)
+            if not starting:
+                err = float(np.max(np.abs(out.command - q)))
+                if err > stats["max_tracking_error_rad"]:
+                    stats["max_tracking_error_rad"] = err
+            if starting and not self.safety.starting:
+                starting = False
+                track_t0 = now
+                restart = getattr(self.source, "restart", None)
+                if restart:
+                    restart()
+            # ------------------------------------------------ record
+            if recorder is not None:
+                p = targets.pelvis_offset if targets is not None else (math.nan,) * 3
+                row[0:3] = p
+                ik = desired if desired is not None else np.full(n, math.nan)
+                vel = rig.actuator_velocities_to_joint(np.asarray(state.velocity, float)[idx])
+                block = np.stack([ik, out.command, cmd_act, q, act_pos, vel,
+                                  np.asarray(state.effort, float)[idx], np.asarray(state.error, float)[idx]], axis=1)
+                row[3:] = block.reshape(-1)
+                recorder.write([_fmt(now - loop_t0), out.mode], row)
+            stats["ticks"] += 1
+            # ------------------------------------------------ timing
+            done = time.perf_counter()
+            tick_ms.append((done - now) * 1e3)
+            next_t += period
+            if done > next_t:
+                stats["overruns"] += 1
+                next_t = done  # do not try to catch up with a burst of ticks
+            else:
+                time.sleep(next_t - done)
+        stats["tracking_started_s"] = None if track_t0 is None else round(track_t0 - loop_t0, 4)
+        return time.perf_counter() - loop_t0
+
+
+def run_loop(rig: RigConfig, bus: Bus, solver: PostureSolver, source: TargetSource,
+             options: LoopOptions | None = None) -> dict[str, Any]:
+    """Convenience: build a `ControlLoop` and run it; returns its statistics."""
+    return ControlLoop(rig, bus, solver, source, options).run()
+
+
+def write_summary(stats: dict[str, Any], path: Path | str) -> None:
+    """Write the statistics as JSON (e.g. next to the recording)."""
+    Path(path).write_text(json.dumps(stats, indent=2, default=float) + "\n")
