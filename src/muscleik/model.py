@@ -1,0 +1,535 @@
+"""The musculoskeletal model: one MuJoCo model, evaluated on independent coordinates.
+
+The IK and the statics work on *independent* coordinates θ: the root free joint (3 translations
+in the world frame, 3 rotations in the root's local frame, as MuJoCo's free-joint velocity) and
+every 1-DOF joint that is not driven by a joint equality constraint. The MyoLeg knee's
+translations/rotations and the patella follow knee_angle through the model's quartic
+polynomials; they are set exactly from those polynomials (never through MuJoCo's soft equality
+constraints), and every Jacobian, moment arm and generalised force is carried through the chain
+rule G = ∂q_full/∂θ.
+
+World frame of the default posture: x forward, y left, z up, floor at z = 0.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import mujoco
+import numpy as np
+
+from muscleik.muscles import MuscleParams, force_bounds
+
+GRAVITY = 9.81
+DEFAULT_MODEL = "myolegs"
+SIDES = ("r", "l")
+SIDE_NAMES = {"r": "right", "l": "left"}
+
+
+class ModelError(ValueError):
+    """A model, posture or load that cannot be used, with what to fix."""
+
+
+@dataclass(frozen=True)
+class Load:
+    """An added load: a point mass (kg) and/or an external force (N, world frame) on a segment.
+
+    `point` is in the segment's body frame (m); None means the segment's own centre of mass
+    (or the alias site, e.g. `chest`).
+    """
+
+    segment: str
+    mass: float = 0.0
+    force: tuple[float, float, float] | None = None
+    point: tuple[float, float, float] | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> "Load":
+        """Parse `SEGMENT=KG` (e.g. `chest=40`)."""
+        if "=" not in text:
+            raise ModelError(f"load {text!r}: expected SEGMENT=KG, e.g. chest=40")
+        seg, kg = text.split("=", 1)
+        try:
+            mass = float(kg)
+        except ValueError:
+            raise ModelError(f"load {text!r}: {kg!r} is not a number of kilograms") from None
+        return cls(seg.strip(), mass)
+
+
+# Segment aliases of the default model: name -> (body, site giving the load point or None).
+SEGMENT_ALIASES = {"chest": ("torso", "chest"), "torso": ("torso", None), "trunk": ("torso", None)}
+
+
+@dataclass(frozen=True)
+class ContactPoint:
+    name: str
+    side: str  # "r" / "l"
+    kind: str  # "heel" | "mth" | "toe"
+    body: int
+    local: np.ndarray
+
+
+@dataclass
+class State:
+    """Everything the statics and the IK need at one posture θ (arrays, SI units).
+
+    n = number of independent coordinates, m = muscles, k = contact points.
+    """
+
+    q: np.ndarray  # independent qpos (root 7 + joints)
+    qpos: np.ndarray  # full qpos, dependents set from the polynomials
+    G: np.ndarray  # (nv, n) ∂q_full/∂θ
+    length: np.ndarray  # (m,) muscle-tendon lengths, m
+    B: np.ndarray  # (n, m) moment arms: generalised force of unit tensions, B f = τ_muscle
+    f_min: np.ndarray  # (m,) passive force (activation 0), N
+    f_max: np.ndarray  # (m,) activation 1, N
+    df_min_dL: np.ndarray
+    df_max_dL: np.ndarray
+    com: np.ndarray  # (3,) whole-body COM incl. loads
+    J_com: np.ndarray  # (3, n)
+    total_mass: float
+    tau_gravity: np.ndarray  # (n,) generalised force applied by gravity and the loads
+    contact_pos: np.ndarray  # (k, 3) world positions
+    J_contact: np.ndarray  # (k, 3, n)
+    body_pos: dict = field(default_factory=dict)  # name -> (3,)
+    body_mat: dict = field(default_factory=dict)  # name -> (3,3)
+    J_body: dict = field(default_factory=dict)  # name -> (6, n) [linear; angular] at body origin
+
+    @property
+    def tau_required(self) -> np.ndarray:
+        """Generalised force the muscles and the ground must supply: −(gravity + loads)."""
+        return -self.tau_gravity
+
+
+def _rotz(angle: float) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(q, np.array([0.0, 0.0, 1.0]), angle)
+    return q
+
+
+class Model:
+    """A MuJoCo muscle model with independent coordinates, loads and foot contact points.
+
+    `path=None` loads the embedded default (`myolegs` from myo-sim); otherwise any MuJoCo XML
+    with muscle actuators. `joint_limits=False` switches the hard joint ranges off (the muscles'
+    own bounds then decide the range of motion).
+    """
+
+    def __init__(self, path: str | Path | None = None, *, joint_limits: bool = True,
+                 loads: Sequence[Load] = (), mjmodel: mujoco.MjModel | None = None):
+        if mjmodel is not None:
+            self.m = mjmodel
+            self.source = "custom"
+        elif path is None or str(path) == DEFAULT_MODEL:
+            self.m = _load_default()
+            self.source = DEFAULT_MODEL
+        else:
+            p = Path(path)
+            if not p.exists():
+                raise ModelError(f"model file {p} does not exist")
+            try:
+                self.m = mujoco.MjModel.from_xml_path(str(p))
+            except Exception as e:  # mujoco raises ValueError with the parser message
+                raise ModelError(f"model file {p} could not be loaded: {e}") from None
+            self.source = str(p)
+        self.d = mujoco.MjData(self.m)
+        self.joint_limits = joint_limits
+        self._setup_coordinates()
+        self._setup_muscles()
+        self._setup_contacts()
+        self.loads: tuple[Load, ...] = ()
+        self._load_terms: list[tuple[int, np.ndarray, float, np.ndarray]] = []
+        self.set_loads(loads)
+        self._jac = np.zeros((3, self.m.nv))
+        self._jacr = np.zeros((3, self.m.nv))
+        self._moment = np.zeros((self.m.nu, self.m.nv))
+
+    # ------------------------------------------------------------------ setup
+    def _setup_coordinates(self) -> None:
+        m = self.m
+        dependent: dict[int, tuple[int, np.ndarray]] = {}
+        for e in range(m.neq):
+            if int(m.eq_type[e]) == int(mujoco.mjtEq.mjEQ_JOINT) and m.eq_active0[e] and m.eq_obj2id[e] >= 0:
+                dependent[int(m.eq_obj1id[e])] = (int(m.eq_obj2id[e]), m.eq_data[e][:5].copy())
+        self.has_root = m.njnt > 0 and int(m.jnt_type[0]) == int(mujoco.mjtJoint.mjJNT_FREE)
+        joints = []
+        for j in range(m.njnt):
+            t = int(m.jnt_type[j])
+            if t == int(mujoco.mjtJoint.mjJNT_FREE):
+                if j != 0:
+                    raise ModelError("only a free joint at the root is supported")
+                continue
+            if t not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+                raise ModelError(f"joint {m.joint(j).name}: ball joints are not supported")
+            if j not in dependent:
+                joints.append(j)
+        for j, (master, _) in dependent.items():
+            if master in dependent:
+                raise ModelError(f"joint {m.joint(j).name}: chained equality constraints are not supported")
+        self.joint_ids = np.array(joints, dtype=int)
+        self.joint_names = tuple(m.joint(j).name for j in joints)
+        root_names = ("root_x", "root_y", "root_z", "root_rx", "root_ry", "root_rz") if self.has_root else ()
+        self.coord_names = root_names + self.joint_names
+        self.n_root = 6 if self.has_root else 0
+        self.nq_root = 7 if self.has_root else 0
+        self.n = self.n_root + len(joints)
+        # Column of each independent coordinate, index into the reduced q vector.
+        self._jqpos = m.jnt_qposadr[self.joint_ids]
+        self._jdof = m.jnt_dofadr[self.joint_ids]
+        self.dep = []  # (qposadr, dofadr, master column, master qposadr, coefficients)
+        col_of_joint = {int(j): self.n_root + k for k, j in enumerate(joints)}
+        for j, (master, coef) in dependent.items():
+            self.dep.append((int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j]), col_of_joint[master],
+                             int(m.jnt_qposadr[master]), coef))
+        self.G0 = np.zeros((m.nv, self.n))
+        if self.has_root:
+            self.G0[:6, :6] = np.eye(6)
+        for k, dof in enumerate(self._jdof):
+            self.G0[dof, self.n_root + k] = 1.0
+        self.lower = np.full(self.n, -np.inf)
+        self.upper = np.full(self.n, np.inf)
+        self.set_joint_limits(self.joint_limits)
+        self.index = {name: k for k, name in enumerate(self.coord_names)}
+
+    def set_joint_limits(self, on: bool) -> None:
+        """Keep (True) or switch off (False) the model's hard joint ranges."""
+        self.joint_limits = on
+        for k, j in enumerate(self.joint_ids):
+            c = self.n_root + k
+            if on and self.m.jnt_limited[j]:
+                self.lower[c], self.upper[c] = self.m.jnt_range[j]
+            else:
+                self.lower[c], self.upper[c] = -np.inf, np.inf
+
+    def _setup_muscles(self) -> None:
+        m = self.m
+        musc = [a for a in range(m.nu)
+                if int(m.actuator_gaintype[a]) == int(mujoco.mjtGain.mjGAIN_MUSCLE)
+                and int(m.actuator_biastype[a]) == int(mujoco.mjtBias.mjBIAS_MUSCLE)]
+        if not musc:
+            raise ModelError(f"model {self.source} has no muscle actuators")
+        self.muscle_ids = np.array(musc, dtype=int)
+        self.muscle_names = tuple(m.actuator(a).name for a in musc)
+        self.muscle = MuscleParams.from_model(m, self.muscle_ids)
+        # Crowninshield's weights: A_i proportional to the peak isometric force (∝ PCSA).
+        self.muscle_area = self.muscle.f0 / self.muscle.f0.max()
+
+    def _setup_contacts(self) -> None:
+        """Heel, metatarsal-head and toe-tip points of each foot, at floor level of the reference pose.
+
+        Heel points: bottom of the rear ends of the calcaneus capsules. Metatarsal heads: on the
+        toes segment, on the mtp axis (so they stay on the floor when the heel rises), at floor
+        level. Toe tips: bottom of the front ends of the toe capsules.
+        """
+        m, d = self.m, self.d
+        self.contacts: list[ContactPoint] = []
+        need = [f"{b}_{s}" for s in SIDES for b in ("calcn", "toes")]
+        if any(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) < 0 for b in need):
+            self.floor0 = 0.0
+            return
+        d.qpos[:] = m.qpos0
+        mujoco.mj_kinematics(m, d)
+        pts: list[tuple[str, str, str, int, np.ndarray]] = []
+        for s in SIDES:
+            calcn = m.body(f"calcn_{s}").id
+            toes = m.body(f"toes_{s}").id
+            caps = [g for g in range(m.ngeom) if m.geom_bodyid[g] == calcn and int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_CAPSULE)]
+            tcaps = [g for g in range(m.ngeom) if m.geom_bodyid[g] == toes and int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_CAPSULE)]
+            if len(caps) < 2 or not tcaps:
+                raise ModelError(f"foot {s}: expected capsule collision geoms on calcn_{s} and toes_{s}")
+            fwd = d.xpos[toes] - d.xpos[calcn]
+            fwd[2] = 0
+            fwd /= np.linalg.norm(fwd)
+
+            def ends(g):
+                R = d.geom_xmat[g].reshape(3, 3)
+                a = d.geom_xpos[g] + R[:, 2] * m.geom_size[g][1]
+                b = d.geom_xpos[g] - R[:, 2] * m.geom_size[g][1]
+                return (a, b) if a @ fwd > b @ fwd else (b, a)  # (front, back)
+
+            heels = sorted((ends(g)[1] for g in caps[:2]), key=lambda p: abs(p[0]))
+            pts += [(f"heel_med_{s}", s, "heel", calcn, heels[0]), (f"heel_lat_{s}", s, "heel", calcn, heels[1])]
+            jm = m.joint(f"mtp_angle_{s}").id
+            anchor, axis = d.xanchor[jm].copy(), d.xaxis[jm].copy()
+            axis[2] = 0
+            axis /= np.linalg.norm(axis)
+            medial = np.array([-np.sign(anchor[0]), 0, 0])  # the model's x axis points left
+            if axis @ medial < 0:
+                axis = -axis
+            pts += [(f"mth1_{s}", s, "mth", toes, anchor + 0.03 * axis), (f"mth5_{s}", s, "mth", toes, anchor - 0.035 * axis)]
+            fronts = sorted((ends(g)[0] for g in tcaps), key=lambda p: -(p @ fwd))
+            tip = fronts[0]
+            pts += [(f"toe_med_{s}", s, "toe", toes, tip), (f"toe_lat_{s}", s, "toe", toes, anchor - 0.035 * axis + 0.045 * fwd)]
+        floor = min(float(d.geom_xpos[g][2] - m.geom_size[g][0]) for g in range(m.ngeom)
+                    if m.geom_bodyid[g] in {m.body(b).id for b in need} and int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_CAPSULE))
+        self.floor0 = floor
+        for name, s, kind, body, p in pts:
+            p = p.copy()
+            p[2] = floor
+            local = d.xmat[body].reshape(3, 3).T @ (p - d.xpos[body])
+            self.contacts.append(ContactPoint(name, s, kind, body, local))
+        self.contact_names = tuple(c.name for c in self.contacts)
+        self._contact_body = np.array([c.body for c in self.contacts])
+        self._contact_local = np.array([c.local for c in self.contacts])
+
+    # ------------------------------------------------------------------ loads
+    def resolve_segment(self, segment: str) -> tuple[int, np.ndarray | None]:
+        """Body id and default local point for a segment name or alias."""
+        body, site = SEGMENT_ALIASES.get(segment, (segment, None))
+        bid = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_BODY, body)
+        if bid < 0:
+            known = sorted(set(SEGMENT_ALIASES) | {self.m.body(b).name for b in range(1, self.m.nbody)})
+            raise ModelError(f"unknown segment {segment!r}; known: {', '.join(known)}")
+        local = None
+        if site is not None:
+            sid = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_SITE, site)
+            if sid >= 0 and self.m.site_bodyid[sid] == bid:
+                local = self.m.site_pos[sid].copy()
+        return bid, local
+
+    def set_loads(self, loads: Iterable[Load]) -> None:
+        terms = []
+        for ld in loads:
+            if not math.isfinite(ld.mass) or ld.mass < 0:
+                raise ModelError(f"load on {ld.segment!r}: mass must be a finite number ≥ 0 kg, got {ld.mass}")
+            bid, local = self.resolve_segment(ld.segment)
+            if ld.point is not None:
+                local = np.asarray(ld.point, float)
+            if local is None:
+                local = self.m.body_ipos[bid].copy()
+            force = np.zeros(3) if ld.force is None else np.asarray(ld.force, float)
+            if force.shape != (3,) or not np.isfinite(force).all():
+                raise ModelError(f"load on {ld.segment!r}: force must be three finite numbers (N)")
+            terms.append((bid, local, float(ld.mass), force))
+        self.loads = tuple(loads)
+        self._load_terms = terms
+
+    @property
+    def body_mass(self) -> float:
+        root = 1 if self.m.nbody > 1 else 0
+        return float(self.m.body_subtreemass[root])
+
+    @property
+    def load_mass(self) -> float:
+        return sum(t[2] for t in self._load_terms)
+
+    # ------------------------------------------------------------------ postures
+    def full_qpos(self, q: np.ndarray) -> np.ndarray:
+        """Full MuJoCo qpos from independent coordinates, dependents from their polynomials."""
+        qpos = self.m.qpos0.copy()
+        qpos[: self.nq_root] = q[: self.nq_root]
+        qpos[self._jqpos] = q[self.nq_root:]
+        for adr, _, _, madr, c in self.dep:
+            x = qpos[madr] - self.m.qpos0[madr]
+            qpos[adr] = self.m.qpos0[adr] + c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * c[4])))
+        return qpos
+
+    def coupling(self, q: np.ndarray) -> np.ndarray:
+        """G = ∂q_full/∂θ (nv × n) at q."""
+        G = self.G0.copy()
+        for _, dof, col, madr, c in self.dep:
+            x = q[self.nq_root + col - self.n_root] - self.m.qpos0[madr]
+            G[dof, col] = c[1] + x * (2 * c[2] + x * (3 * c[3] + x * 4 * c[4]))
+        return G
+
+    def integrate(self, q: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
+        """q ⊕ Δθ: root translation in world, root rotation in the local frame, joints added."""
+        dtheta = np.asarray(dtheta, float)
+        out = np.array(q, dtype=float, copy=True)
+        if self.has_root:
+            out[:3] += dtheta[:3]
+            quat = out[3:7].copy()
+            mujoco.mju_quatIntegrate(quat, dtheta[3:6], 1.0)
+            mujoco.mju_normalize4(quat)
+            out[3:7] = quat
+        out[self.nq_root:] += dtheta[self.n_root:]
+        return out
+
+    def difference(self, q1: np.ndarray, q0: np.ndarray) -> np.ndarray:
+        """Δθ such that integrate(q0, Δθ) ≈ q1 (the inverse of `integrate`)."""
+        out = np.zeros(self.n)
+        if self.has_root:
+            out[:3] = q1[:3] - q0[:3]
+            v = np.zeros(3)
+            mujoco.mju_subQuat(v, q1[3:7], q0[3:7])
+            out[3:6] = v
+        out[self.n_root:] = q1[self.nq_root:] - q0[self.nq_root:]
+        return out
+
+    def check_posture(self, q: np.ndarray) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.nq_root + len(self.joint_ids),):
+            raise ModelError(f"posture must have {self.nq_root + len(self.joint_ids)} values, got shape {q.shape}")
+        if not np.isfinite(q).all():
+            bad = [self._q_name(i) for i in np.flatnonzero(~np.isfinite(q))]
+            raise ModelError(f"posture has non-finite values in {', '.join(bad)}")
+        return q
+
+    def _q_name(self, i: int) -> str:
+        if i < self.nq_root:
+            return ("root_x", "root_y", "root_z", "root_qw", "root_qx", "root_qy", "root_qz")[i]
+        return self.joint_names[i - self.nq_root]
+
+    def joint_angles(self, q: np.ndarray) -> dict[str, float]:
+        return {n: float(q[self.nq_root + k]) for k, n in enumerate(self.joint_names)}
+
+    def posture_from_angles(self, angles: dict[str, float], root: np.ndarray | None = None) -> np.ndarray:
+        q = np.zeros(self.nq_root + len(self.joint_ids))
+        if self.has_root:
+            q[:7] = root if root is not None else self.m.qpos0[:7]
+        for name, v in angles.items():
+            if name not in self.index:
+                raise ModelError(f"unknown joint {name!r}")
+            q[self.nq_root + self.index[name] - self.n_root] = v
+        return q
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, q: np.ndarray, bodies: Sequence[str] = ()) -> State:
+        """All model quantities at posture q (see `State`). `bodies`: also their poses/Jacobians."""
+        q = self.check_posture(q)
+        m, d = self.m, self.d
+        qpos = self.full_qpos(q)
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_tendon(m, d)
+        mujoco.mj_transmission(m, d)
+        G = self.coupling(q)
+        mi = self.muscle_ids
+        length = d.actuator_length[mi].copy()
+        mujoco.mju_sparse2dense(self._moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+        B = -(self._moment[mi] @ G).T
+        f_min, f_max, dmin, dmax = force_bounds(self.muscle, length)
+        root = 1 if m.nbody > 1 else 0
+        mujoco.mj_jacSubtreeCom(m, d, self._jac, root)
+        Jc = self._jac @ G
+        M = self.body_mass
+        gvec = np.array([0.0, 0.0, -GRAVITY])
+        com_sum = M * d.subtree_com[root].copy()
+        Jcom_sum = M * Jc
+        tau = M * (Jc.T @ gvec)
+        mass = M
+        for bid, local, lm, force in self._load_terms:
+            p = d.xpos[bid] + d.xmat[bid].reshape(3, 3) @ local
+            mujoco.mj_jac(m, d, self._jac, None, p, bid)
+            Jp = self._jac @ G
+            tau += Jp.T @ (lm * gvec + force)
+            com_sum += lm * p
+            Jcom_sum += lm * Jp
+            mass += lm
+        k = len(self.contacts)
+        cpos = np.zeros((k, 3))
+        Jcon = np.zeros((k, 3, self.n))
+        for i in range(k):
+            bid = self._contact_body[i]
+            p = d.xpos[bid] + d.xmat[bid].reshape(3, 3) @ self._contact_local[i]
+            cpos[i] = p
+            mujoco.mj_jac(m, d, self._jac, None, p, bid)
+            Jcon[i] = self._jac @ G
+        st = State(q=q.copy(), qpos=qpos, G=G, length=length, B=B, f_min=f_min, f_max=f_max,
+                   df_min_dL=dmin, df_max_dL=dmax, com=com_sum / mass, J_com=Jcom_sum / mass,
+                   total_mass=mass, tau_gravity=tau, contact_pos=cpos, J_contact=Jcon)
+        for name in bodies:
+            bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+            if bid < 0:
+                raise ModelError(f"unknown segment {name!r}")
+            mujoco.mj_jacBody(m, d, self._jac, self._jacr, bid)
+            st.body_pos[name] = d.xpos[bid].copy()
+            st.body_mat[name] = d.xmat[bid].reshape(3, 3).copy()
+            st.J_body[name] = np.vstack([self._jac @ G, self._jacr @ G])
+        return st
+
+    # ------------------------------------------------------------------ default postures
+    def standing_posture(self, knee: float = 0.26, com_ahead_of_ankle: float = 0.03) -> np.ndarray:
+        """Symmetric standing posture, feet flat on the floor (z = 0), facing +x.
+
+        Knees bent by `knee` rad (fully straight knees make a downward pelvis move singular);
+        hip flexion and ankle angle are solved so that both feet stay flat at their reference
+        place and the COM lies `com_ahead_of_ankle` metres in front of the ankles.
+        """
+        from scipy.optimize import least_squares
+
+        if not self.contacts:
+            raise ModelError("standing posture needs a model with feet (calcn/toes bodies)")
+        root = np.zeros(7)
+        root[:3] = [0.0, 0.0, self.m.qpos0[2] - self.floor0]
+        root[3:7] = _rotz(math.pi / 2)  # MyoLeg faces −y; turn it to face +x
+        base = self.posture_from_angles({f"knee_angle_{s}": knee for s in SIDES}, root)
+        solved = ("hip_flexion", "hip_adduction", "hip_rotation", "ankle_angle", "subtalar_angle")
+
+        def build(x):
+            q = base.copy()
+            q[0] += x[-2]
+            q[2] += x[-1]
+            for s in SIDES:
+                for k, name in enumerate(solved):
+                    q[self.nq_root + self.index[f"{name}_{s}"] - self.n_root] = x[k]
+            return q
+
+        x0 = np.zeros(len(solved) + 2)
+        ref_x = self.evaluate(base).contact_pos[:, 0].copy()
+        ref_x -= ref_x[[c.kind == "mth" for c in self.contacts]].mean()  # metatarsals at x = 0
+        mth = np.array([c.kind == "mth" for c in self.contacts])
+
+        def resid(x):
+            st = self.evaluate(build(x), bodies=("talus_r", "talus_l"))
+            ankle_x = 0.5 * (st.body_pos["talus_r"][0] + st.body_pos["talus_l"][0])
+            return np.concatenate([st.contact_pos[:, 2], (st.contact_pos[:, 0] - ref_x)[mth],
+                                   [st.com[0] - (ankle_x + com_ahead_of_ankle)]])
+
+        sol = least_squares(resid, x0, xtol=1e-12, ftol=1e-12)
+        q = build(sol.x)
+        err = np.abs(resid(sol.x)).max()
+        if err > 2e-3:
+            raise ModelError(f"could not place both feet flat (residual {err:.4f} m)")
+        return q
+
+    def squat_posture(self, depth: float = 0.15) -> np.ndarray:
+        """A symmetric posture with the pelvis `depth` m below standing, feet flat (for statics)."""
+        from scipy.optimize import least_squares
+
+        q0 = self.standing_posture()
+        st0 = self.evaluate(q0, bodies=("pelvis",))
+        z_target = st0.body_pos["pelvis"][2] - depth
+        ref = st0.contact_pos.copy()
+        ix = {n: self.nq_root + self.index[n] - self.n_root for n in self.joint_names}
+
+        def build(x):
+            q = q0.copy()
+            q[0] += x[3]
+            q[2] += x[4]
+            for s in SIDES:
+                q[ix[f"hip_flexion_{s}"]] = x[0]
+                q[ix[f"knee_angle_{s}"]] = x[1]
+                q[ix[f"ankle_angle_{s}"]] = x[2]
+            return q
+
+        def resid(x):
+            st = self.evaluate(build(x), bodies=("pelvis",))
+            return np.concatenate([st.contact_pos[:, 2], st.contact_pos[:, 0] - ref[:, 0],
+                                   [st.body_pos["pelvis"][2] - z_target, st.com[0] - 0.5 * (ref[:, 0].min() + ref[:, 0].max()) + 0.04]])
+
+        x0 = np.array([q0[ix["hip_flexion_r"]], q0[ix["knee_angle_r"]], q0[ix["ankle_angle_r"]], 0, 0])
+        sol = least_squares(resid, x0, xtol=1e-12, ftol=1e-12)
+        return build(sol.x)
+
+
+_DEFAULT_CACHE: dict[str, mujoco.MjModel] = {}
+
+
+def _load_default() -> mujoco.MjModel:
+    """Compile myo-sim's `myolegs` once per process; later loads get an independent copy."""
+    if "model" not in _DEFAULT_CACHE:
+        try:
+            from myo_sim.build.compose import build_spec
+        except ImportError as e:  # pragma: no cover - dependency of the package
+            raise ModelError("the embedded model needs the `myo-sim` package (pip install myo-sim)") from e
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            _DEFAULT_CACHE["model"] = build_spec(DEFAULT_MODEL).compile()
+    return copy.deepcopy(_DEFAULT_CACHE["model"])

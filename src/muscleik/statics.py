@@ -1,0 +1,313 @@
+"""Static inverse dynamics with ground contact, and Crowninshield's static optimisation.
+
+One QP per posture (paper eq. 16-17): unknowns are the muscle tensions f and, with the `contact`
+ground model, the forces of the foot points in contact (unilateral, linearised friction pyramid):
+
+    minimise  Σ (f_i / A_i)² + w_λ Σ β²          (A_i ∝ peak isometric force)
+    s.t.      B f + Σ J_cᵀ D β = −τ_gravity+loads   for every DOF, floating base included
+              f_min(θ) ≤ f ≤ f_max(θ),  β ≥ 0.
+
+With the `prescribed` ground model (the paper's order) the ground force is computed first (body
+weight split between the feet by the lever rule on the COM, each foot's force at a centre of
+pressure under the COM, clipped to the foot) and only the joint rows are solved for f; the
+floating-base rows are reported as the balance residual.
+
+∂f/∂θ comes from implicit differentiation of the KKT system with the active set fixed; the model
+derivatives it needs (∂B/∂θ, ∂J_c/∂θ, ∂τ/∂θ, ∂f_bounds/∂θ) are taken by forward differences of
+the MuJoCo model quantities (as MuJoCo's own mjd_* derivatives are), and the result is checked
+against finite differences of the whole solve in the tests.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import daqp
+import numpy as np
+
+from muscleik.model import GRAVITY, SIDE_NAMES, SIDES, Model, State
+
+GROUND_MODELS = ("contact", "prescribed")
+FRICTION = 0.8
+CONTACT_TOL = 1e-3  # m: a point this close to the floor may carry force
+_EQ = 5  # daqp sense: equality
+_ACTIVE, _LOWER = 1, 2
+
+
+class StaticsError(RuntimeError):
+    """The static problem could not be solved (solver failure, not infeasibility)."""
+
+
+def pyramid_basis(mu: float = FRICTION) -> np.ndarray:
+    """3×4 edges of the linearised friction cone: n ± μ t1, n ± μ t2 (world z is the normal)."""
+    return np.array([[mu, -mu, 0.0, 0.0], [0.0, 0.0, mu, -mu], [1.0, 1.0, 1.0, 1.0]])
+
+
+@dataclass
+class StaticsResult:
+    """Solution of one static optimisation. Forces in N, residuals in N or N·m."""
+
+    feasible: bool
+    forces: np.ndarray  # (m,) muscle tensions
+    contact_mask: np.ndarray  # (k,) which contact points carried force
+    contact_forces: np.ndarray  # (k, 3) world-frame forces of every point (0 where not in contact)
+    residual: float  # max |equilibrium error| over the solved rows
+    base_residual: np.ndarray  # (6,) floating-base imbalance (prescribed model; ~0 for contact)
+    ground: str
+    status: str
+    infeasible_dofs: list = field(default_factory=list)  # [(coordinate, shortfall N or N·m)]
+    active_lower: np.ndarray | None = None
+    active_upper: np.ndarray | None = None
+    solve_ms: float = 0.0
+    cost: float = 0.0
+    # Internals for the sensitivity.
+    x: np.ndarray | None = None
+    multipliers: np.ndarray | None = None
+    sense: np.ndarray | None = None
+
+    def grf_vertical(self, model: Model) -> dict[str, float]:
+        out = {}
+        for s in SIDES:
+            idx = [i for i, c in enumerate(model.contacts) if c.side == s]
+            out[SIDE_NAMES[s]] = float(self.contact_forces[idx, 2].sum())
+        return out
+
+    def top_muscles(self, model: Model, count: int = 10) -> dict[str, float]:
+        order = np.argsort(-self.forces)[:count]
+        return {model.muscle_names[i]: float(self.forces[i]) for i in order}
+
+
+class Statics:
+    """Static optimisation on a `Model`; keeps the last active set to warm-start the next solve."""
+
+    def __init__(self, model: Model, ground: str = "contact", *, contact_weight: float = 1e-4,
+                 friction: float = FRICTION):
+        if ground not in GROUND_MODELS:
+            raise ValueError(f"unknown ground model {ground!r}; choose one of {', '.join(GROUND_MODELS)}")
+        self.model = model
+        self.ground = ground
+        self.contact_weight = contact_weight
+        self.D = pyramid_basis(friction)
+        self._warm: tuple | None = None  # (key, sense)
+
+    # ------------------------------------------------------------------ problem data
+    def contact_mask(self, st: State, tol: float = CONTACT_TOL) -> np.ndarray:
+        return st.contact_pos[:, 2] <= tol
+
+    def prescribed_contact_forces(self, st: State, mask: np.ndarray) -> np.ndarray:
+        """Ground force per point for the `prescribed` model: weight split by the lever rule.
+
+        Each foot's vertical force acts at the centre of pressure under the COM (fore-aft),
+        clipped to the foot's points in contact; it is shared between the foot's rearmost and
+        frontmost contact pairs by linear interpolation, so resultant and moment are those of
+        the force at the centre of pressure.
+        """
+        m = self.model
+        W = st.total_mass * GRAVITY
+        k = len(m.contacts)
+        forces = np.zeros((k, 3))
+        feet = {}
+        for s in SIDES:
+            idx = np.array([i for i, c in enumerate(m.contacts) if c.side == s and mask[i]], dtype=int)
+            if idx.size:
+                feet[s] = idx
+        if not feet:
+            return forces
+        if len(feet) == 2:
+            yr = st.contact_pos[feet["r"], 1].mean()
+            yl = st.contact_pos[feet["l"], 1].mean()
+            share_l = np.clip((st.com[1] - yr) / (yl - yr), 0.0, 1.0) if abs(yl - yr) > 1e-9 else 0.5
+            shares = {"l": share_l, "r": 1.0 - share_l}
+        else:
+            shares = {s: 1.0 for s in feet}
+        for s, idx in feet.items():
+            xs = st.contact_pos[idx, 0]
+            x_cop = np.clip(st.com[0], xs.min(), xs.max())
+            rear = idx[np.isclose(xs, xs.min(), atol=0.02)]
+            front = idx[np.isclose(xs, xs.max(), atol=0.02)]
+            xr, xf = st.contact_pos[rear, 0].mean(), st.contact_pos[front, 0].mean()
+            a = 0.0 if xf - xr < 1e-9 else (x_cop - xr) / (xf - xr)
+            Fz = W * shares[s]
+            forces[rear, 2] += (1 - a) * Fz / len(rear)
+            forces[front, 2] += a * Fz / len(front)
+        return forces
+
+    def problem(self, st: State, mask: np.ndarray):
+        """(A, b, lower, upper, rows, contact columns) of the QP at state `st` with contact `mask`."""
+        m = self.model
+        nm = len(m.muscle_names)
+        if self.ground == "contact":
+            idx = np.flatnonzero(mask)
+            Jc = np.concatenate([st.J_contact[i].T @ self.D for i in idx], axis=1) if idx.size else np.zeros((m.n, 0))
+            A = np.hstack([st.B, Jc])
+            b = st.tau_required.copy()
+            nb = Jc.shape[1]
+            lower = np.concatenate([st.f_min, np.zeros(nb)])
+            upper = np.concatenate([st.f_max, np.full(nb, np.inf)])
+            rows = np.arange(m.n)
+        else:
+            F = self.prescribed_contact_forces(st, mask)
+            tau_c = np.einsum("kin,ki->n", st.J_contact, F)
+            rows = np.arange(m.n_root, m.n)
+            A = st.B[rows]
+            b = (st.tau_required - tau_c)[rows]
+            lower, upper = st.f_min.copy(), st.f_max.copy()
+        return A, b, lower, upper, rows, nm
+
+    def _hessian(self, nx: int, nm: int) -> np.ndarray:
+        h = np.full(nx, self.contact_weight)
+        h[:nm] = 1.0 / self.model.muscle_area**2
+        return h
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, st: State, mask: np.ndarray | None = None, *, warm: bool = True) -> StaticsResult:
+        """Static optimisation at `st`. `mask`: contact points allowed to carry force."""
+        m = self.model
+        t0 = time.perf_counter()
+        if mask is None:
+            mask = self.contact_mask(st)
+        A, b, lower, upper, rows, nm = self.problem(st, mask)
+        nx = A.shape[1]
+        h = self._hessian(nx, nm)
+        H = np.diag(h)
+        key = (self.ground, nx, tuple(mask))
+        sense = np.zeros(nx + A.shape[0], dtype=np.int32)
+        sense[nx:] = _EQ
+        if warm and self._warm is not None and self._warm[0] == key:
+            sense[:nx] = self._warm[1][:nx]
+        bounds_ok = np.all(lower <= upper + 1e-9)
+        x, fval, flag, info = daqp.solve(H, np.zeros(nx), A, np.concatenate([upper, b]),
+                                         np.concatenate([lower, b]), sense)
+        ok = flag == 1 and bounds_ok
+        if ok:
+            res = np.abs(A @ x - b).max()
+            scale = max(1.0, np.abs(b).max())
+            viol = max(0.0, (lower - x).max(), (x - upper).max())
+            ok = res <= 1e-6 * scale and viol <= 1e-6 * max(1.0, np.abs(upper[np.isfinite(upper)]).max())
+        k = len(m.contacts)
+        cf = np.zeros((k, 3))
+        ms = (time.perf_counter() - t0) * 1e3
+        if self.ground == "prescribed":
+            cf = self.prescribed_contact_forces(st, mask)
+        if not ok:
+            self._warm = None
+            return self._infeasible(st, mask, A, b, lower, upper, rows, nm, ms, flag)
+        lam = np.asarray(info["lam"])
+        new_sense = sense.copy()
+        tol = 1e-9
+        fin_lo, fin_up = np.isfinite(lower), np.isfinite(upper)
+        at_lo = fin_lo & (np.abs(x - np.where(fin_lo, lower, 0)) <= tol * np.maximum(1, np.abs(np.where(fin_lo, lower, 0))))
+        at_up = fin_up & (np.abs(x - np.where(fin_up, upper, 0)) <= tol * np.maximum(1, np.abs(np.where(fin_up, upper, 0)))) & ~at_lo
+        new_sense[:nx] = 0
+        new_sense[:nx][at_lo] = _ACTIVE | _LOWER
+        new_sense[:nx][at_up] = _ACTIVE
+        self._warm = (key, new_sense)
+        if self.ground == "contact":
+            beta = x[nm:].reshape(-1, 4)
+            cf[np.flatnonzero(mask)] = beta @ self.D.T
+            base_res = np.zeros(m.n_root)
+        else:
+            tau_c = np.einsum("kin,ki->n", st.J_contact, cf)
+            base_res = (st.B @ x[:nm] + tau_c - st.tau_required)[: m.n_root]
+        residual = float(np.abs(A @ x - b).max())
+        return StaticsResult(True, x[:nm].copy(), mask.copy(), cf, residual, base_res, self.ground, "optimal",
+                             active_lower=at_lo[:nm], active_upper=at_up[:nm], solve_ms=ms,
+                             cost=float(0.5 * np.sum(h * x * x)), x=x, multipliers=lam, sense=new_sense)
+
+    def _infeasible(self, st, mask, A, b, lower, upper, rows, nm, ms, flag) -> StaticsResult:
+        """Least-squares relaxation: which DOFs the muscles (and ground) cannot hold, by how much."""
+        m = self.model
+        nx = A.shape[1]
+        ne = A.shape[0]
+        lo = np.minimum(lower, upper)
+        # Unknowns [x, s]: A x + s = b, minimise ‖s‖² (dominant) + tiny regularisation of x.
+        H = np.diag(np.concatenate([np.full(nx, 1e-8), np.full(ne, 1.0)]))
+        Aa = np.hstack([A, np.eye(ne)])
+        sense = np.zeros(nx + ne + ne, dtype=np.int32)
+        sense[nx + ne:] = _EQ
+        bu = np.concatenate([upper, np.full(ne, np.inf), b])
+        bl = np.concatenate([lo, np.full(ne, -np.inf), b])
+        z, _, flag2, _ = daqp.solve(H, np.zeros(nx + ne), Aa, bu, bl, sense)
+        dofs = []
+        if flag2 == 1:
+            s = z[nx:]
+            tol = 1e-3 * max(1.0, np.abs(b).max())
+            for r, v in zip(rows, s):
+                if abs(v) > tol:
+                    dofs.append((m.coord_names[r], float(v)))
+            forces = np.clip(z[:nm], lo[:nm], upper[:nm])
+        else:
+            forces = np.clip(np.zeros(nm), lo[:nm], upper[:nm])
+        if not dofs:
+            status = f"solver exit flag {flag}; no DOF shortfall found (numerical failure)"
+        else:
+            status = "infeasible: muscles cannot hold " + ", ".join(f"{n} (short by {v:+.1f})" for n, v in dofs)
+        k = len(m.contacts)
+        return StaticsResult(False, forces, mask.copy(), np.zeros((k, 3)), float("inf"), np.zeros(m.n_root),
+                             self.ground, status, dofs, solve_ms=ms)
+
+    # ------------------------------------------------------------------ sensitivity
+    def sensitivity(self, q: np.ndarray, res: StaticsResult, st: State | None = None, *,
+                    step: float = 1e-6, coords: np.ndarray | None = None) -> np.ndarray:
+        """∂f/∂θ (m × n) at posture q for the solution `res`, active set and contact set fixed.
+
+        Implicit differentiation of the KKT conditions of the QP; the model derivatives are
+        forward differences of the model quantities with step `step` (rad or m). Root
+        translations have zero derivative (nothing in the problem depends on them) and are
+        skipped.
+        """
+        if not res.feasible:
+            raise StaticsError("no sensitivity at an infeasible posture: " + res.status)
+        m = self.model
+        if st is None:
+            st = m.evaluate(q)
+        mask = res.contact_mask
+        A, b, lower, upper, rows, nm = self.problem(st, mask)
+        x, lam = res.x, res.multipliers
+        nx = A.shape[1]
+        fixed = np.zeros(nx, bool)
+        fixed[: nm] = res.active_lower | res.active_upper
+        if self.ground == "contact":
+            fixed[nm:] = (res.sense[nm:nx] & _ACTIVE).astype(bool)
+        at_lower = np.zeros(nx, bool)
+        at_lower[:nm] = res.active_lower
+        if self.ground == "contact":
+            at_lower[nm:] = fixed[nm:]
+        free = ~fixed
+        h = self._hessian(nx, nm)
+        Af = A[:, free]
+        # Equality multipliers from stationarity on the free variables: H_F x_F + A_Fᵀ ν = 0.
+        nu = np.linalg.lstsq(Af.T, -h[free] * x[free], rcond=None)[0]
+        nf = int(free.sum())
+        ne = A.shape[0]
+        K = np.zeros((nf + ne, nf + ne))
+        K[:nf, :nf] = np.diag(h[free])
+        K[:nf, nf:] = Af.T
+        K[nf:, :nf] = Af
+        if coords is None:
+            coords = np.arange(3 if m.has_root else 0, m.n)
+        rhs = np.zeros((nf + ne, len(coords)))
+        dxX = np.zeros((int(fixed.sum()), len(coords)))
+        for j, c in enumerate(coords):
+            e = np.zeros(m.n)
+            e[c] = step
+            stp = m.evaluate(m.integrate(q, e))
+            A2, b2, lo2, up2, _, _ = self.problem(stp, mask)
+            dA = (A2 - A) / step
+            db = (b2 - b) / step
+            with np.errstate(invalid="ignore"):
+                dbound = np.where(at_lower, lo2 - lower, up2 - upper) / step
+            dxX[:, j] = dbound[fixed]
+            rhs[:nf, j] = -(dA[:, free].T @ nu)
+            rhs[nf:, j] = db - dA @ x - A[:, fixed] @ dxX[:, j]
+        try:
+            sol = np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:
+            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+        dx = np.zeros((nx, len(coords)))
+        dx[free] = sol[:nf]
+        dx[fixed] = dxX
+        out = np.zeros((nm, m.n))
+        out[:, coords] = dx[:nm]
+        return out
