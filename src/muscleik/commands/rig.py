@@ -1,0 +1,234 @@
+"""`muscleik run` (drive a rig from an input through the IK) and `muscleik calibrate`."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from muscleik.rig import ConfigError, RigConfig, calibration_document, calibration_path_for, load_rig, write_calibration
+
+EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
+
+
+def make_solver(criterion: str, rate_hz: float):
+    """The IK's loop solver (`muscleik.ik.make_loop_solver`); imported lazily because it loads
+    the musculoskeletal model. Raises RuntimeError with a clear message when unavailable."""
+    try:
+        from muscleik.ik import make_loop_solver
+    except ImportError as e:
+        raise RuntimeError(f"the IK solver is not available (muscleik.ik.make_loop_solver: {e})") from None
+    return make_loop_solver(criterion=criterion, rate_hz=rate_hz)
+
+
+@contextlib.contextmanager
+def open_bus(rig: RigConfig, sim: bool, faults: list[str] = ()) -> Iterator:
+    """The rig's bus (unopened), or with `sim` its simulated twin's bus, with `faults`
+    (`KIND:id=N[:at=S]` strings) injected into the twin."""
+    from muscleik.drivers import create_bus
+
+    specs = rig.actuator_specs()
+    if not sim:
+        if faults:
+            raise ValueError("--sim-fault needs --sim")
+        yield create_bus(rig.bus.driver, specs, **rig.bus.params)
+        return
+    from muscleik.sim import FaultSpec, start_twin
+
+    parsed = [FaultSpec.parse(f) for f in faults]
+    with start_twin(rig.bus.driver, specs, parsed) as twin:
+        yield create_bus(rig.bus.driver, specs, **{**rig.bus.params, **twin.bus_params})
+
+
+# --------------------------------------------------------------------------- run
+def _summary_table(stats: dict) -> str:
+    t, ik = stats["tick_ms"], stats["ik_ms"]
+    lines = [
+        f"ticks                 {stats['ticks']}",
+        f"rate                  {stats['rate_hz']:.1f} Hz (target {stats['target_rate_hz']:.0f}), "
+        f"{stats['overruns']} overruns",
+        f"tick                  median {t['median']:.3f} ms, p99 {t['p99']:.3f} ms, max {t['max']:.3f} ms",
+        f"IK step               median {ik['median']:.3f} ms, p99 {ik['p99']:.3f} ms",
+        f"max tracking error    {stats['max_tracking_error_rad']:.4f} rad",
+        f"stopped by            {stats['stop_reason']}",
+        f"torque off at exit    {'yes' if stats['torque_off_at_exit'] else 'NO ' + str(stats['unreachable_at_exit'])}",
+    ]
+    for f in stats["faults"]:
+        who = f"actuator {f['actuator_id']}" if f["actuator_id"] is not None else "bus"
+        lines.append(f"FAULT at {f['time_s']:.3f} s  {who}  {f['kind']}: {f['message']}")
+    if stats.get("record"):
+        lines.append(f"record                {stats['record']}")
+    return "\n".join(lines)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from muscleik.inputs import open_input
+    from muscleik.loop import ControlLoop, LoopOptions, write_summary
+
+    try:
+        rig = load_rig(args.config)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.sim_fault and not args.sim:
+        print("error: --sim-fault needs --sim", file=sys.stderr)
+        return EXIT_USAGE
+    rate = args.rate or rig.rate_hz
+    try:
+        solver = make_solver(args.criterion, rate)
+    except RuntimeError as e:
+        print(f"error: muscleik run: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        source = open_input(args.input)
+    except (ValueError, ConfigError, RuntimeError, OSError) as e:
+        print(f"error: --input {args.input}: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    options = LoopOptions(rate_hz=rate, duration_s=args.duration, record=args.record,
+                          allow_torque_on=args.allow_torque_on, hold_after_s=args.hold_after,
+                          park_after_s=args.park_after)
+    try:
+        with open_bus(rig, args.sim, args.sim_fault) as bus:
+            stats = ControlLoop(rig, bus, solver, source, options).run()
+    except ValueError as e:  # bad fault spec, unknown model, ...
+        source.close()
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    stats["config"] = str(args.config)
+    stats["sim"] = bool(args.sim)
+    stats["input"] = args.input
+    stats["solver"] = type(solver).__name__
+    if args.record:
+        write_summary(stats, Path(args.record).with_suffix(".summary.json"))
+    if args.json:
+        print(json.dumps(stats, indent=2, default=float))
+    else:
+        print(_summary_table(stats))
+    return EXIT_FAULT if stats["faults"] or not stats["torque_off_at_exit"] else EXIT_OK
+
+
+# --------------------------------------------------------------------------- calibrate
+def record_calibration(rig: RigConfig, bus, duration_s: float | None = None, rate_hz: float = 50.0,
+                       should_stop: Callable[[], bool] = lambda: False,
+                       progress: Callable[[np.ndarray], None] | None = None) -> tuple[dict, dict]:
+    """With torque off, take the zero offsets (actuator rad) from the first reading and the range
+    of motion (joint-side rad, relative to those zeros) from every reading until `duration_s`
+    or `should_stop()`. The bus must be open. Returns ({joint: zero}, {joint: (min, max)})."""
+    unreachable = bus.disable_torque()
+    if unreachable:
+        raise RuntimeError(f"could not turn torque off on actuators {unreachable}")
+
+    def read() -> np.ndarray:
+        s = bus.read_state()
+        return np.asarray(s.position, float)[[s.ids.index(i) for i in rig.ids]]
+
+    zero = read()
+    sign = np.array([j.direction * j.gear_ratio for j in rig.joints], float)
+    lo = np.zeros(len(rig.joints))
+    hi = np.zeros(len(rig.joints))
+    t_end = None if duration_s is None else time.monotonic() + duration_s
+    while not should_stop() and (t_end is None or time.monotonic() < t_end):
+        q = (read() - zero) / sign
+        np.minimum(lo, q, out=lo)
+        np.maximum(hi, q, out=hi)
+        if progress:
+            progress(q)
+        time.sleep(1.0 / rate_hz)
+    names = [j.name for j in rig.joints]
+    return dict(zip(names, zero.tolist())), {n: (float(a), float(b)) for n, a, b in zip(names, lo, hi)}
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    try:
+        rig = load_rig(args.config, calibration=False)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.output:
+        out = Path(args.output)
+    elif args.sim:
+        print("error: with --sim give --output (a simulated calibration must not replace the rig's)", file=sys.stderr)
+        return EXIT_USAGE
+    else:
+        out = calibration_path_for(rig.path)
+    stop = threading.Event()
+    interactive = sys.stdin.isatty() and args.duration is None
+    try:
+        with open_bus(rig, args.sim) as bus:
+            bus.open()
+            old = None
+            if threading.current_thread() is threading.main_thread():
+                old = signal.signal(signal.SIGINT, lambda *_: stop.set())
+            try:
+                print(f"Torque is off on {rig.name}. Hold the rig in its zero posture"
+                      + (" and press Enter." if interactive else "; the zero is taken now."), file=sys.stderr)
+                if interactive:
+                    sys.stdin.readline()
+                print("Move every joint through its range of motion by hand; "
+                      + ("Ctrl-C to finish." if args.duration is None else f"recording for {args.duration} s."),
+                      file=sys.stderr)
+
+                def show(q: np.ndarray) -> None:
+                    if sys.stderr.isatty():
+                        sys.stderr.write("\r" + " ".join(f"{math.degrees(x):6.1f}" for x in q) + " deg")
+                        sys.stderr.flush()
+
+                zeros, ranges = record_calibration(rig, bus, args.duration, should_stop=stop.is_set, progress=show)
+            finally:
+                if old is not None:
+                    signal.signal(signal.SIGINT, old)
+                bus.close()
+    except Exception as e:  # a bus fault or a port that does not open: nothing is written
+        print(f"\nerror: calibration failed, nothing written: {e}", file=sys.stderr)
+        return EXIT_FAULT
+    doc = calibration_document(rig, zeros, ranges)
+    write_calibration(out, doc)
+    if args.json:
+        print(json.dumps({"calibration": str(out), **doc}, indent=2))
+    else:
+        print(f"\nwrote {out}")
+        for j in rig.joints:
+            lo, hi = ranges[j.name]
+            print(f"  {j.name:14s} zero {zeros[j.name]:+.4f} rad   range [{lo:+.3f}, {hi:+.3f}] rad")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- registration
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="drive a rig (or its simulated twin) from an input through the IK",
+                       description="Run the control loop: input -> IK -> rig -> safety -> bus. Exit status 0 "
+                                   "on a clean run, 3 on a fault (the summary is still written).")
+    p.add_argument("config", help="rig config: a path or a shipped name (dynamixel_leg, can_leg)")
+    p.add_argument("--sim", action="store_true", help="use the bus's simulated twin (same wire protocol)")
+    p.add_argument("--input", required=True,
+                   help="trajectory:NAME|PATH, gamepad[:/dev/input/eventN], udp[:PORT]")
+    p.add_argument("--duration", type=float, help="seconds to run (default: until the input finishes)")
+    p.add_argument("--rate", type=float, help="loop rate in Hz (default: the rig's)")
+    p.add_argument("--record", help="CSV file: every tick's targets, posture, commands and measured state")
+    p.add_argument("--sim-fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault into the twin, e.g. no-reply:id=3:at=2.0 (repeatable)")
+    p.add_argument("--criterion", default="muscle", help="IK criterion: muscle, min_norm, weighted")
+    p.add_argument("--allow-torque-on", action="store_true", help="take over a rig whose torque is already on")
+    p.add_argument("--hold-after", type=float, default=0.1, help="stale input: hold after this many s")
+    p.add_argument("--park-after", type=float, default=1.0, help="stale input: ramp to parking after this many s")
+    p.add_argument("--json", action="store_true", help="print the statistics as JSON")
+    p.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("calibrate", help="record zero offsets and range of motion with torque off",
+                       description="Torque off; hold the rig in its zero posture, then move each joint "
+                                   "through its range by hand; Ctrl-C writes <config>.calibration.yaml.")
+    c.add_argument("config", help="rig config: a path or a shipped name")
+    c.add_argument("--sim", action="store_true", help="calibrate the simulated twin (needs --output)")
+    c.add_argument("--duration", type=float, help="stop after this many seconds instead of Ctrl-C")
+    c.add_argument("--output", help="calibration file (default: next to the config)")
+    c.add_argument("--json", action="store_true", help="print the calibration as JSON")
+    c.set_defaults(func=cmd_calibrate)
