@@ -292,6 +292,14 @@ class DynamixelBus(Bus):
             out.append(ActuatorInfo(aid, number, model.name if model else None))
         return out
 
+    def reboot(self, actuator_id: int) -> None:
+        """Reboot one servo: clears its hardware error; torque comes back off (re-sync needed)."""
+        port = self._require_open()
+        result, error = self._ph.reboot(port, actuator_id)
+        self._check(actuator_id, result, error, "reboot", alert_ok=True)
+        self._torque_on = False
+        self._goal_synced = False
+
     # ------------------------------------------------------------------ configuration
     def _write(self, aid: int, name: str, value: int) -> None:
         f = self.models[aid][name]

@@ -298,8 +298,9 @@ class Emulator:
         return s
 
     # ---------------------------------------------------------------- replies
-    def _reply(self, now: float, s: Servo, error: int, params: bytes = b"", *, level_needed: int = 2) -> list[tuple[float, bytes]]:
-        if s.table[68] < level_needed or self._active(now, s.id, "no-reply"):
+    def _reply(self, now: float, s: Servo, error: int, params: bytes = b"", *, level_needed: int = 2,
+               level: int | None = None) -> list[tuple[float, bytes]]:
+        if (s.table[68] if level is None else level) < level_needed or self._active(now, s.id, "no-reply"):
             return []
         delay = s.table[9] * 2e-6
         d = self._active(now, s.id, "delay")
@@ -390,7 +391,8 @@ class Emulator:
                 s.registered = (addr, bytes(prm[2:]))
                 s.table[69] = 1
                 return self._reply(now, s, 0)
-            return self._reply(now, s, s.write(addr, bytes(prm[2:])))
+            level = s.table[68]  # a write that changes the level is answered under the old one
+            return self._reply(now, s, s.write(addr, bytes(prm[2:])), level=level)
         if inst == P.INST_REBOOT:
             r = self._reply(now, s, 0)
             s.reboot()
