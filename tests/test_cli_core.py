@@ -1,0 +1,30 @@
+import json
+
+from muscleik.cli import main
+
+
+def test_statics_json_keys(capsys):
+    assert main(["statics", "--pose", "stand", "--load", "chest=10", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("feasible", "residual", "total_mass_kg", "grf_vertical_n", "top_muscles", "solve_ms"):
+        assert key in out
+    assert out["feasible"] is True
+    assert abs(out["total_mass_kg"] - 85.0) < 0.1
+    assert abs(sum(out["grf_vertical_n"].values()) - out["total_mass_kg"] * 9.81) < 0.005 * out["total_mass_kg"] * 9.81
+    assert len(out["top_muscles"]) == 10
+
+
+def test_statics_bad_load_is_a_clear_error(capsys):
+    assert main(["statics", "--load", "elbow=3"]) == 2
+    assert "unknown segment 'elbow'" in capsys.readouterr().err
+
+
+def test_bench_only_subset(capsys):
+    assert main(["bench", "--only", "model_eval_ms", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"model_eval_ms"}
+    assert out["model_eval_ms"]["n"] >= 300 and out["model_eval_ms"]["median"] > 0
+
+
+def test_bench_unknown_key(capsys):
+    assert main(["bench", "--only", "nope"]) == 2

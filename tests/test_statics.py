@@ -1,0 +1,126 @@
+"""Static optimisation: equilibrium, ground force, bounds, a second QP solver, infeasibility, ∂f/∂θ."""
+
+import numpy as np
+import pytest
+import quadprog
+
+from muscleik.model import GRAVITY, Load, Model
+from muscleik.statics import Statics
+
+
+def _random_postures(model, q0, count, seed=0, scale=0.08):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        dq = rng.normal(0, scale, model.n)
+        dq[:6] = 0  # keep the root: feet must stay near the floor
+        out.append(model.integrate(q0, dq))
+    return out
+
+
+def _ground_all(st):
+    return np.ones(len(st.contact_pos), bool)
+
+
+@pytest.mark.parametrize("ground", ["contact", "prescribed"])
+@pytest.mark.parametrize("pose", ["stand", "squat"])
+def test_equilibrium_grf_and_bounds(model, stand, squat, ground, pose):
+    q = stand if pose == "stand" else squat
+    st = model.evaluate(q)
+    r = Statics(model, ground).solve(st)
+    assert r.feasible, r.status
+    A_res = st.B @ r.forces + np.einsum("kin,ki->n", st.J_contact, r.contact_forces) - st.tau_required
+    rows = slice(None) if ground == "contact" else slice(model.n_root, None)
+    assert np.abs(A_res[rows]).max() <= 1e-6 * np.abs(st.tau_required).max()
+    total = r.contact_forces[:, 2].sum()
+    assert total == pytest.approx(st.total_mass * GRAVITY, rel=5e-3)
+    assert np.all(r.forces >= st.f_min - 1e-6) and np.all(r.forces <= st.f_max + 1e-6)
+    assert np.all(r.contact_forces[:, 2] >= -1e-9)
+
+
+def test_load_adds_to_ground_force(stand):
+    m = Model(loads=[Load("chest", 40)])
+    st = m.evaluate(stand)
+    r = Statics(m).solve(st)
+    assert r.feasible
+    assert sum(r.grf_vertical(m).values()) == pytest.approx((m.body_mass + 40) * GRAVITY, rel=5e-3)
+
+
+def test_second_qp_solver_agrees_on_random_postures(model, stand):
+    s = Statics(model, "contact")
+    checked = 0
+    for q in _random_postures(model, stand, 12, seed=1):
+        st = model.evaluate(q)
+        mask = _ground_all(st)
+        r = s.solve(st, mask)
+        if not r.feasible:
+            continue
+        A, b, lo, up, _, nm = s.problem(st, mask)
+        h = s._hessian(A.shape[1], nm)
+        fin = np.isfinite(up)
+        n = A.shape[1]
+        C = np.hstack([A.T, np.eye(n), -np.eye(n)[:, fin]])
+        bb = np.concatenate([b, lo, -up[fin]])
+        x = quadprog.solve_qp(np.diag(h), np.zeros(n), C, bb, meq=A.shape[0])[0]
+        np.testing.assert_allclose(r.x[:nm], x[:nm], atol=1e-5 * max(1, np.abs(x).max()))
+        checked += 1
+    assert checked >= 6
+
+
+def test_impossible_load_is_reported_infeasible_with_the_dofs(squat):
+    m = Model(loads=[Load("chest", 2000)])
+    r = Statics(m).solve(m.evaluate(squat))
+    assert not r.feasible
+    names = [n for n, _ in r.infeasible_dofs]
+    assert any(n.startswith("knee_angle") or n.startswith("hip_flexion") or n.startswith("ankle") for n in names), names
+    assert "cannot hold" in r.status
+
+
+def test_no_ground_contact_is_infeasible_at_the_base(model, stand):
+    q = stand.copy()
+    q[2] += 0.05  # lift the whole body: no point can carry force
+    st = model.evaluate(q)
+    r = Statics(model).solve(st)
+    assert not r.feasible
+    assert "root_z" in [n for n, _ in r.infeasible_dofs]
+
+
+@pytest.mark.parametrize("ground", ["contact", "prescribed"])
+def test_sensitivity_matches_central_differences(model, squat, ground):
+    s = Statics(model, ground)
+    st = model.evaluate(squat)
+    r = s.solve(st)
+    assert r.feasible
+    dfd = s.sensitivity(squat, r, st)
+    checked = 0
+    for c in range(3, model.n):
+        h = 1e-5
+        e = np.zeros(model.n)
+        e[c] = h
+        rp = s.solve(model.evaluate(model.integrate(squat, e)), r.contact_mask, warm=False)
+        rm = s.solve(model.evaluate(model.integrate(squat, -e)), r.contact_mask, warm=False)
+        if not (np.array_equal(rp.sense, r.sense) and np.array_equal(rm.sense, r.sense)):
+            continue  # active set changed: the derivative is not defined there
+        fd = (rp.forces - rm.forces) / (2 * h)
+        scale = max(1.0, np.abs(fd).max())
+        assert np.abs(fd - dfd[:, c]).max() <= 1e-3 * scale, model.coord_names[c]
+        checked += 1
+    assert checked >= 12
+    # Root translations change nothing in the problem.
+    assert np.abs(dfd[:, :3]).max() == 0
+
+
+def test_warm_start_gives_the_same_solution(model, stand):
+    s = Statics(model)
+    qs = _random_postures(model, stand, 5, seed=5, scale=0.02)
+    for q in qs:
+        st = model.evaluate(q)
+        warm = s.solve(st, warm=True)
+        cold = Statics(model).solve(st, warm=False)
+        if warm.feasible:
+            np.testing.assert_allclose(warm.forces, cold.forces, atol=1e-6)
+
+
+def test_unknown_ground_model(model):
+    with pytest.raises(ValueError, match="unknown ground model"):
+        Statics(model, "magic")
