@@ -176,12 +176,16 @@ class CanTwin:
         inertia: float = 0.01,
         damping: float = 0.05,
         temperature: float = 30.0,
+        reply_timeout_ms: float = 25.0,
         **python_can_kwargs,
     ):
         specs = [a if isinstance(a, ActuatorSpec) else ActuatorSpec(id=int(a), model=model) for a in actuators]
         self.interface = interface
         self.channel = channel if channel is not None else f"muscleik-can-{uuid.uuid4().hex[:12]}"
         self.master_id = master_id
+        # A node thread in the same Python process can be scheduled late by the interpreter
+        # (GIL), so the twin advertises a roomier reply timeout than a real bus needs.
+        self.reply_timeout_ms = reply_timeout_ms
         self.python_can_kwargs = python_can_kwargs
         positions = positions or {}
         self.nodes: dict[int, MitMotorNode] = {}
@@ -202,7 +206,7 @@ class CanTwin:
 
     @property
     def bus_params(self) -> dict:
-        params = {"interface": self.interface, "channel": self.channel}
+        params = {"interface": self.interface, "channel": self.channel, "reply_timeout_ms": self.reply_timeout_ms}
         if self.master_id:
             params["master_id"] = self.master_id
         return params
@@ -227,6 +231,9 @@ class CanTwin:
 
     # -- lifecycle
     def start(self) -> "CanTwin":
+        """Open the channel and start answering (idempotent: `start_twin` already did)."""
+        if self._thread is not None:
+            return self
         self._bus = can.Bus(interface=self.interface, channel=self.channel, **self.python_can_kwargs)
         self._t0 = time.monotonic()
         self._stop.clear()
@@ -321,7 +328,8 @@ def start_twin(actuators: Sequence[ActuatorSpec | int], faults: Iterable[FaultSp
 
     `params`: interface (default "virtual"), channel (default a unique name), model (preset for
     actuators without one), master_id, positions {id: rad}, inertia kg·m², damping N·m·s/rad,
-    temperature °C, and python-can bus keyword arguments. Returns the started `CanTwin`.
+    temperature °C, reply_timeout_ms (put into `bus_params`), and python-can bus keyword
+    arguments. Returns the started `CanTwin`.
     """
     return CanTwin(actuators, faults, **params).start()
 
