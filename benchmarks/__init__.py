@@ -14,6 +14,7 @@ BENCHMARKS: dict[str, str] = {
     "static_opt_cold_ms": "muscleik.benchmarks.bench_core:static_opt_cold_ms",
     "static_opt_warm_ms": "muscleik.benchmarks.bench_core:static_opt_warm_ms",
     "sensitivity_ms": "muscleik.benchmarks.bench_core:sensitivity_ms",
+    "can_cycle_ms": "muscleik.benchmarks.bench_can:can_cycle_ms",
 }
 
 
