@@ -16,6 +16,7 @@ because the SDK implements only the master side. Layers, each usable alone:
 from __future__ import annotations
 
 import math
+import heapq
 import os
 import select
 import signal
@@ -507,13 +508,28 @@ def _open_pty() -> tuple[int, int, str]:
 
 
 def _serve(emu: Emulator, master: int, stop_fds: Sequence[int], on_control=None) -> None:
-    """Serve packets on the pty master until one of `stop_fds` is readable and says stop."""
+    """Serve packets on the pty master until one of `stop_fds` is readable and says stop.
+
+    Replies are queued with their send time instead of slept on, so a servo with an injected
+    delay does not hold back the answers to later instructions (on a real bus they interleave).
+    """
     fds = [master, *stop_fds]
+    pending: list[tuple[float, int, bytes]] = []  # heap of (send at, sequence, bytes)
+    seq = 0
     while True:
-        try:
+        now = time.perf_counter()
+        while pending and pending[0][0] <= now:
+            os.write(master, heapq.heappop(pending)[2])
+        if pending:
+            wait = pending[0][0] - now
+            if wait < 0.002:  # select() is too coarse for return delay times of microseconds
+                ready, _, _ = select.select(fds, [], [], 0)
+                if not ready:
+                    continue
+            else:
+                ready, _, _ = select.select(fds, [], [], wait - 0.001)
+        else:
             ready, _, _ = select.select(fds, [], [], 0.5)
-        except InterruptedError:
-            continue
         for fd in ready:
             if fd == master:
                 try:
@@ -522,22 +538,17 @@ def _serve(emu: Emulator, master: int, stop_fds: Sequence[int], on_control=None)
                     # EIO happens only when no slave fd is open; we keep one, so this is transient
                     time.sleep(0.001)
                     continue
+                t = time.perf_counter()
                 for delay, reply in emu.feed(data):
-                    if delay > 0:
-                        _precise_sleep(delay)
-                    os.write(master, reply)
+                    t += delay  # the servos of one instruction answer one after the other
+                    if t <= time.perf_counter() and not pending:
+                        os.write(master, reply)
+                    else:
+                        seq += 1
+                        heapq.heappush(pending, (t, seq, reply))
             else:
                 if on_control is None or not on_control(fd):
                     return
-
-
-def _precise_sleep(seconds: float) -> None:
-    """Sleep with sub-millisecond precision (return delay times are microseconds)."""
-    end = time.perf_counter() + seconds
-    if seconds > 0.002:
-        time.sleep(seconds - 0.001)
-    while time.perf_counter() < end:
-        pass
 
 
 def _child_main(fd: int) -> None:
