@@ -1,0 +1,469 @@
+"""Minimum muscle-force-change inverse kinematics (the paper's eq. 20-24), and its baselines.
+
+One step solves a QP for Δθ over the independent coordinates:
+
+    minimise   Δθᵀ (W ∂f/∂θ)ᵀ (W ∂f/∂θ) Δθ + ε‖Δθ‖²          criterion `muscle`
+               ‖Δθ‖²                                         criterion `min_norm` (eq. 12)
+               Δθᵀ M(θ) Δθ  (joint-space inertia)           criterion `weighted` (eq. 11)
+    s.t.       J_task Δθ = Δx                 pelvis position (all axes or height), orientation
+               J_toes Δθ = −drift             toes fixed in position and orientation
+               z_heel + J_z Δθ ≥ 0            heels free to rise, never below the floor
+               f + ∂f/∂θ Δθ ≤ f_max + ∂f_max/∂θ Δθ  (and ≥ f_min + …)   muscle bounds at θ+Δθ
+               A_poly (c + J_com Δθ) ≤ b_poly  COM ground projection in the support polygon (eq. 24)
+               θ_min ≤ θ + Δθ ≤ θ_max, |Δθ| ≤ trust region.
+
+Tasks, constraints and criteria are small objects (mink-style) stacked by `solve_step`; adding a
+task never touches the solver. W = I (`newton`, the paper's literal Σ(Δf)²) or diag(1/F0)
+(`normalised`). No rule about heels appears anywhere: whether they rise comes from the objective
+and the constraints.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Iterable, Sequence
+
+import daqp
+import mujoco
+import numpy as np
+from scipy.spatial import ConvexHull
+
+from muscleik.model import SIDES, Load, Model, State
+from muscleik.statics import CONTACT_TOL, Statics, StaticsResult
+from muscleik.targets import SolveResult, Targets
+
+CRITERIA = ("muscle", "min_norm", "weighted")
+_EQ = 5
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    """Formulation switches (all recorded in experiment summaries)."""
+
+    criterion: str = "muscle"
+    ground: str = "contact"
+    weight: str = "normalised"  # "newton" | "normalised"
+    pelvis: str = "xyz"  # "xyz" | "height"
+    pelvis_orientation: str = "free"  # "free" | "fixed"
+    joint_limits: bool = True
+    lower_rows: str = "hard"  # "hard" | "off": the f ≥ f_min rows
+    damping: float = 1e-6
+    max_pelvis_step: float = 0.01  # m per IK step
+    max_joint_step: float = 0.1  # rad per IK step
+    polygon_margin: float = 0.005  # m inside the support polygon
+    contact_tol: float = CONTACT_TOL
+
+    def __post_init__(self):
+        checks = {"criterion": CRITERIA, "ground": ("contact", "prescribed"), "weight": ("newton", "normalised"),
+                  "pelvis": ("xyz", "height"), "pelvis_orientation": ("free", "fixed"), "lower_rows": ("hard", "off")}
+        for k, allowed in checks.items():
+            if getattr(self, k) not in allowed:
+                raise ValueError(f"IK option {k}={getattr(self, k)!r}: choose one of {', '.join(allowed)}")
+
+
+@dataclass
+class StepContext:
+    """What tasks and constraints see at the current posture."""
+
+    model: Model
+    config: IKConfig
+    q: np.ndarray
+    st: State
+    mask: np.ndarray
+    statics: StaticsResult | None
+    dfdq: np.ndarray | None  # (m, n)
+
+
+# ---------------------------------------------------------------------- tasks (equalities)
+@dataclass
+class PelvisPosition:
+    target: np.ndarray  # world (3,), NaN = free axis
+    axes: tuple[int, ...] = (0, 1, 2)
+    name: str = "pelvis position"
+
+    def rows(self, ctx: StepContext):
+        J = ctx.st.J_body["pelvis"][:3]
+        err = self.target - ctx.st.body_pos["pelvis"]
+        axes = [a for a in self.axes if np.isfinite(self.target[a])]
+        e = err[axes]
+        nrm = np.linalg.norm(e)
+        if nrm > ctx.config.max_pelvis_step:
+            e = e * (ctx.config.max_pelvis_step / nrm)
+        return J[axes], e
+
+    def error(self, st: State) -> float:
+        err = self.target - st.body_pos["pelvis"]
+        axes = [a for a in self.axes if np.isfinite(self.target[a])]
+        return float(np.linalg.norm(err[axes])) if axes else 0.0
+
+
+def _rot_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """World-frame rotation vector ω with exp(ω) R = R_target."""
+    qt, qc = np.zeros(4), np.zeros(4)
+    mujoco.mju_mat2Quat(qt, R_target.reshape(-1))
+    mujoco.mju_mat2Quat(qc, R.reshape(-1))
+    conj = np.zeros(4)
+    mujoco.mju_negQuat(conj, qc)
+    qe = np.zeros(4)
+    mujoco.mju_mulQuat(qe, qt, conj)
+    w = np.zeros(3)
+    mujoco.mju_quat2Vel(w, qe, 1.0)
+    return w
+
+
+@dataclass
+class BodyOrientation:
+    body: str
+    target: np.ndarray  # (3,3)
+    name: str = "orientation"
+
+    def rows(self, ctx: StepContext):
+        return ctx.st.J_body[self.body][3:], _rot_error(self.target, ctx.st.body_mat[self.body])
+
+    def error(self, st: State) -> float:
+        return float(np.linalg.norm(_rot_error(self.target, st.body_mat[self.body])))
+
+
+@dataclass
+class BodyFixed:
+    """A segment held at its pose (used for the toes: position and orientation)."""
+
+    body: str
+    pos: np.ndarray
+    mat: np.ndarray
+    name: str = "toes fixed"
+
+    def rows(self, ctx: StepContext):
+        st = ctx.st
+        e = np.concatenate([self.pos - st.body_pos[self.body], _rot_error(self.mat, st.body_mat[self.body])])
+        return st.J_body[self.body], e
+
+    def error(self, st: State) -> float:
+        return float(np.linalg.norm(self.pos - st.body_pos[self.body]))
+
+
+# ---------------------------------------------------------------------- constraints (G Δθ ≤ h)
+class FloorContact:
+    """Every foot point stays on or above the floor: z + J_z Δθ ≥ 0."""
+
+    name = "floor"
+
+    def rows(self, ctx: StepContext):
+        return -ctx.st.J_contact[:, 2, :], ctx.st.contact_pos[:, 2]
+
+
+class SupportPolygon:
+    """Ground projection of the COM inside the convex hull of the points in contact (eq. 24)."""
+
+    name = "support polygon"
+
+    def rows(self, ctx: StepContext):
+        pts = ctx.st.contact_pos[ctx.mask, :2]
+        if len(pts) < 3:
+            return np.zeros((0, ctx.model.n)), np.zeros(0)
+        hull = ConvexHull(pts)
+        nrm, off = hull.equations[:, :2], hull.equations[:, 2]  # n·p + off ≤ 0 inside
+        c = ctx.st.com[:2]
+        Jc = ctx.st.J_com[:2]
+        return nrm @ Jc, -off - nrm @ c - ctx.config.polygon_margin
+
+
+class MuscleBounds:
+    """f(θ+Δθ) within [f_min, f_max](θ+Δθ), linearised: the paper's force-bound rows."""
+
+    name = "muscle force bounds"
+
+    def __init__(self, lower: bool = True):
+        self.lower = lower
+
+    def rows(self, ctx: StepContext):
+        if ctx.dfdq is None or ctx.statics is None:
+            return np.zeros((0, ctx.model.n)), np.zeros(0)
+        st, f, df = ctx.st, ctx.statics.forces, ctx.dfdq
+        dmax = st.df_max_dL[:, None] * (-st.B.T)
+        dmin = st.df_min_dL[:, None] * (-st.B.T)
+        G = [df - dmax]
+        h = [st.f_max - f]
+        if self.lower:
+            G.append(dmin - df)
+            h.append(f - st.f_min)
+        return np.vstack(G), np.concatenate(h)
+
+
+# ---------------------------------------------------------------------- criteria
+def criterion_hessian(ctx: StepContext) -> np.ndarray:
+    cfg, n = ctx.config, ctx.model.n
+    if cfg.criterion == "min_norm":
+        return np.eye(n)
+    if cfg.criterion == "weighted":
+        m, d = ctx.model.m, ctx.model.d
+        d.qpos[:] = ctx.st.qpos
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_crb(m, d)
+        M = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, M, d.qM)
+        W = ctx.st.G.T @ M @ ctx.st.G
+        return W + 1e-6 * np.trace(W) / n * np.eye(n)
+    df = ctx.dfdq
+    if cfg.weight == "normalised":
+        df = df / ctx.model.muscle.f0[:, None]
+    H = df.T @ df
+    scale = max(1e-12, np.trace(H) / n)
+    return H + cfg.damping * scale * np.eye(n)
+
+
+# ---------------------------------------------------------------------- one step
+@dataclass
+class StepResult:
+    dtheta: np.ndarray
+    status: str
+    dropped: tuple[str, ...] = ()
+    qp_ms: float = 0.0
+
+
+def solve_step(ctx: StepContext, tasks: Sequence, constraints: Sequence) -> StepResult:
+    """Stack tasks (equalities), constraints (inequalities) and the criterion into one QP (daqp).
+
+    If the QP is infeasible, the pelvis task is scaled down, then constraints that are linear
+    predictions (muscle lower rows, then upper rows) are dropped — reported in `dropped` — and
+    finally the pelvis task becomes a least-squares objective. Hard constraints (toes, floor,
+    joint limits, polygon) are never dropped: if even they cannot be met, Δθ = 0.
+    """
+    t0 = time.perf_counter()
+    model, cfg = ctx.model, ctx.config
+    n = model.n
+    H = criterion_hessian(ctx)
+    # Simple bounds: joint limits ∩ trust region.
+    lo = np.full(n, -np.inf)
+    hi = np.full(n, np.inf)
+    qj = ctx.q[model.nq_root:]
+    lo[model.n_root:] = np.maximum(model.lower[model.n_root:] - qj, -cfg.max_joint_step)
+    hi[model.n_root:] = np.minimum(model.upper[model.n_root:] - qj, cfg.max_joint_step)
+    lo[model.n_root:] = np.minimum(lo[model.n_root:], 0.0)  # a posture already past a limit may stay
+    hi[model.n_root:] = np.maximum(hi[model.n_root:], 0.0)
+    lo[:model.n_root] = -cfg.max_joint_step
+    hi[:model.n_root] = cfg.max_joint_step
+
+    task_rows = [(t, *t.rows(ctx)) for t in tasks]
+    con_rows = [(c, *c.rows(ctx)) for c in constraints]
+    pelvis = [i for i, (t, _, _) in enumerate(task_rows) if isinstance(t, PelvisPosition)]
+
+    def attempt(scale: float, drop: set, soft_pelvis: bool):
+        Aeq, beq = [], []
+        Hs = H.copy()
+        f = np.zeros(n)
+        for i, (t, J, e) in enumerate(task_rows):
+            e = e * scale if i in pelvis else e
+            if soft_pelvis and i in pelvis:
+                w = 1e3 * max(1.0, np.trace(H) / n)
+                Hs += w * J.T @ J
+                f -= w * J.T @ e
+                continue
+            Aeq.append(J)
+            beq.append(e)
+        Ain, bin_ = [], []
+        for c, G, h in con_rows:
+            if c.name in drop or G.shape[0] == 0:
+                continue
+            if isinstance(c, MuscleBounds) and "muscle lower rows" in drop:
+                G, h = G[: len(h) // 2], h[: len(h) // 2]
+            Ain.append(G)
+            bin_.append(h)
+        A = np.vstack(Aeq + Ain) if Aeq or Ain else np.zeros((0, n))
+        neq = sum(len(b) for b in beq)
+        bu = np.concatenate([hi] + beq + bin_)
+        bl = np.concatenate([lo] + beq + [np.full(len(b), -np.inf) for b in bin_])
+        sense = np.zeros(len(bu), dtype=np.int32)
+        sense[n:n + neq] = _EQ
+        x, _, flag, _ = daqp.solve(Hs, f, A, bu, bl, sense)
+        if flag != 1:
+            return None
+        # Accept only verified solutions: daqp has been seen to return non-optimal exits.
+        r = A @ x
+        tol = 1e-6
+        if np.abs(r[:neq] - np.concatenate(beq) if neq else 0).max(initial=0) > tol * 10:
+            return None
+        if neq < len(r) and (r[neq:] - bu[n + neq:]).max(initial=-1) > 1e-6:
+            return None
+        if (x - hi).max() > 1e-9 or (lo - x).max() > 1e-9:
+            return None
+        return x
+
+    plans = [(1.0, set(), False), (0.5, set(), False), (0.2, set(), False),
+             (1.0, {"muscle lower rows"}, False), (0.2, {"muscle lower rows"}, False),
+             (1.0, {MuscleBounds.name}, False), (0.2, {MuscleBounds.name}, False),
+             (1.0, {MuscleBounds.name}, True)]
+    if cfg.lower_rows == "off":
+        plans = [(s, d | {"muscle lower rows"}, p) for s, d, p in plans]
+    for scale, drop, soft in plans:
+        x = attempt(scale, drop, soft)
+        if x is not None:
+            status = "ok"
+            if soft:
+                status = "pelvis task not met"
+            elif scale < 1.0:
+                status = "pelvis step reduced"
+            dropped = tuple(sorted(drop))
+            if dropped and cfg.lower_rows != "off":
+                status += "; dropped " + ", ".join(dropped)
+            return StepResult(x, status, dropped, (time.perf_counter() - t0) * 1e3)
+    return StepResult(np.zeros(n), "no feasible step", (), (time.perf_counter() - t0) * 1e3)
+
+
+# ---------------------------------------------------------------------- the solver
+@dataclass
+class IKState:
+    """Outcome of `IK.solve` for one target."""
+
+    q: np.ndarray
+    status: str
+    iterations: int
+    pelvis_error: float
+    toe_drift: float
+    statics: StaticsResult | None
+    state: State
+    step_ms: list = field(default_factory=list)
+
+
+class IK:
+    """Iterates `solve_step` on a model; warm-starts from its last posture (for `track`)."""
+
+    def __init__(self, model: Model, config: IKConfig = IKConfig(), q0: np.ndarray | None = None):
+        self.model = model
+        self.config = config
+        model.set_joint_limits(config.joint_limits)
+        self.statics = Statics(model, config.ground)
+        self.q0 = model.standing_posture() if q0 is None else np.array(q0, float)
+        self.reset()
+
+    def reset(self, q: np.ndarray | None = None) -> None:
+        self.q = (self.q0 if q is None else np.asarray(q, float)).copy()
+        st = self.model.evaluate(self.q, bodies=self._bodies())
+        self.toes = {s: (st.body_pos[f"toes_{s}"].copy(), st.body_mat[f"toes_{s}"].copy()) for s in SIDES}
+        self.pelvis0 = st.body_pos["pelvis"].copy()
+        self.pelvis_mat0 = st.body_mat["pelvis"].copy()
+
+    @staticmethod
+    def _bodies():
+        return ("pelvis", "toes_r", "toes_l")
+
+    def tasks_for(self, pelvis_target: np.ndarray) -> list:
+        cfg = self.config
+        axes = (2,) if cfg.pelvis == "height" else (0, 1, 2)
+        tasks = [PelvisPosition(np.asarray(pelvis_target, float), axes)]
+        if cfg.pelvis_orientation == "fixed":
+            tasks.append(BodyOrientation("pelvis", self.pelvis_mat0, "pelvis orientation"))
+        for s in SIDES:
+            p, R = self.toes[s]
+            tasks.append(BodyFixed(f"toes_{s}", p, R, f"toes_{s} fixed"))
+        return tasks
+
+    def constraints(self) -> list:
+        cons = [FloorContact(), SupportPolygon()]
+        if self.config.criterion == "muscle":
+            cons.append(MuscleBounds(lower=self.config.lower_rows == "hard"))
+        return cons
+
+    def context(self, q: np.ndarray) -> StepContext:
+        m = self.model
+        st = m.evaluate(q, bodies=self._bodies())
+        mask = st.contact_pos[:, 2] <= self.config.contact_tol
+        res, dfdq = None, None
+        if self.config.criterion == "muscle":
+            res = self.statics.solve(st, mask)
+            if res.feasible:
+                dfdq = self.statics.sensitivity(q, res, st)
+        return StepContext(m, self.config, q, st, mask, res, dfdq)
+
+    def step(self, pelvis_target: np.ndarray) -> tuple[np.ndarray, StepResult, StepContext]:
+        """One IK step from the current posture toward the pelvis target (world, m)."""
+        ctx = self.context(self.q)
+        if self.config.criterion == "muscle" and ctx.dfdq is None:
+            # Infeasible statics: no gradient of the muscle forces; fall back to the minimum-norm
+            # step for this step only, and say so.
+            ctx = replace(ctx, config=replace(self.config, criterion="min_norm"))
+            sr = solve_step(ctx, self.tasks_for(pelvis_target), [FloorContact(), SupportPolygon()])
+            sr.status = "statics infeasible (" + (ctx.statics.status if ctx.statics else "?") + "); min_norm step"
+        else:
+            sr = solve_step(ctx, self.tasks_for(pelvis_target), self.constraints())
+        q = self.model.integrate(self.q, sr.dtheta)
+        return q, sr, ctx
+
+    def solve(self, pelvis_target: np.ndarray, max_iter: int = 40, tol: float = 2e-4) -> IKState:
+        """Iterate steps until the pelvis reaches the target (or no progress). Never returns NaN."""
+        target = np.asarray(pelvis_target, float)
+        if target.shape != (3,) or np.isinf(target).any() or np.isnan(target).all():
+            st = self.model.evaluate(self.q, bodies=self._bodies())
+            return IKState(self.q.copy(), "invalid target (NaN/inf)", 0, float("nan"), self._drift(st), None, st)
+        times = []
+        status = "ok"
+        it = 0
+        task = self.tasks_for(target)[0]
+        for it in range(1, max_iter + 1):
+            t0 = time.perf_counter()
+            q, sr, ctx = self.step(target)
+            times.append((time.perf_counter() - t0) * 1e3)
+            moved = np.abs(sr.dtheta).max()
+            self.q = q
+            status = sr.status
+            if sr.status == "no feasible step":
+                break
+            err = task.error(self.model.evaluate(self.q, bodies=self._bodies()))
+            if err < tol and moved < 1e-3:
+                break
+            if moved < 1e-7:
+                break
+        st = self.model.evaluate(self.q, bodies=self._bodies())
+        res = self.statics.solve(st, st.contact_pos[:, 2] <= self.config.contact_tol)
+        perr = task.error(st)
+        if perr > 1e-3 and "not met" not in status:
+            status = f"pelvis task not met ({perr * 1000:.1f} mm short)"
+        return IKState(self.q.copy(), status, it, perr, self._drift(st), res, st, times)
+
+    def _drift(self, st: State) -> float:
+        return max(float(np.linalg.norm(st.body_pos[f"toes_{s}"] - self.toes[s][0])) for s in SIDES)
+
+    def track(self, targets: Iterable[np.ndarray], progress=None) -> list[IKState]:
+        """Follow a sequence of pelvis targets, warm-starting each frame from the previous one."""
+        out = []
+        for k, t in enumerate(targets):
+            out.append(self.solve(t))
+            if progress:
+                progress(k)
+        return out
+
+
+# ---------------------------------------------------------------------- the loop's solver
+class LoopSolver:
+    """`PostureSolver` for the control loop: one IK step per tick toward the pelvis target."""
+
+    def __init__(self, criterion: str = "muscle", steps_per_tick: int = 1, model: Model | None = None, **cfg):
+        self.model = model or Model()
+        self.ik = IK(self.model, IKConfig(criterion=criterion, **cfg))
+        self.steps = steps_per_tick
+        self.joint_names = self.model.joint_names
+
+    def reset(self) -> SolveResult:
+        self.ik.reset()
+        return SolveResult(self.model.joint_angles(self.ik.q))
+
+    def step(self, targets: Targets) -> SolveResult:
+        t0 = time.perf_counter()
+        off = np.asarray(targets.pelvis_offset, float)
+        if off.shape != (3,) or np.isinf(off).any() or np.isnan(off).all():
+            return SolveResult(self.model.joint_angles(self.ik.q), "invalid target (NaN/inf)", 0.0)
+        target = self.ik.pelvis0 + np.where(np.isnan(off), np.nan, off)
+        status = "ok"
+        for _ in range(self.steps):
+            q, sr, _ = self.ik.step(target)
+            if np.isfinite(q).all():
+                self.ik.q = q
+            status = sr.status
+        return SolveResult(self.model.joint_angles(self.ik.q), status, (time.perf_counter() - t0) * 1e3)
+
+
+def make_loop_solver(criterion: str = "muscle", rate_hz: float = 200, **cfg) -> LoopSolver:
+    """The solver the control loop uses (`muscleik run --criterion ...`)."""
+    return LoopSolver(criterion, **cfg)
