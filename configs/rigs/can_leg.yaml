@@ -1,4 +1,5 @@
-# The same 12-joint biped leg rig on MIT-protocol CAN actuators (AK80-9), one SocketCAN bus.
+# The same 12-joint biped leg rig on MIT-protocol CAN actuators (CubeMars AK80-9 with the V3
+# firmware, whose 8-byte reply carries temperature and an error code), one SocketCAN bus.
 # Positions are output-shaft rad as the MIT protocol reports them (the 9:1 gear is inside the
 # actuator), so gear_ratio is 1. kp in N*m/rad, kd in N*m*s/rad, sent with every command.
 name: can_leg
@@ -17,7 +18,7 @@ joints:
   - name: r_hip_yaw
     human_joint: hip_rotation_r
     id: 1
-    model: AK80-9
+    model: AK80-9-v3
     direction: 1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -28,7 +29,7 @@ joints:
   - name: r_hip_roll
     human_joint: hip_adduction_r
     id: 2
-    model: AK80-9
+    model: AK80-9-v3
     direction: 1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -39,7 +40,7 @@ joints:
   - name: r_hip_pitch
     human_joint: hip_flexion_r
     id: 3
-    model: AK80-9
+    model: AK80-9-v3
     direction: 1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -50,7 +51,7 @@ joints:
   - name: r_knee
     human_joint: knee_angle_r
     id: 4
-    model: AK80-9
+    model: AK80-9-v3
     direction: 1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -61,7 +62,7 @@ joints:
   - name: r_ankle_pitch
     human_joint: ankle_angle_r
     id: 5
-    model: AK80-9
+    model: AK80-9-v3
     direction: 1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -72,7 +73,7 @@ joints:
   - name: r_ankle_roll
     human_joint: subtalar_angle_r
     id: 6
-    model: AK80-9
+    model: AK80-9-v3
     direction: 1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -83,7 +84,7 @@ joints:
   - name: l_hip_yaw
     human_joint: hip_rotation_l
     id: 7
-    model: AK80-9
+    model: AK80-9-v3
     direction: -1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -94,7 +95,7 @@ joints:
   - name: l_hip_roll
     human_joint: hip_adduction_l
     id: 8
-    model: AK80-9
+    model: AK80-9-v3
     direction: -1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -105,7 +106,7 @@ joints:
   - name: l_hip_pitch
     human_joint: hip_flexion_l
     id: 9
-    model: AK80-9
+    model: AK80-9-v3
     direction: 1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -116,7 +117,7 @@ joints:
   - name: l_knee
     human_joint: knee_angle_l
     id: 10
-    model: AK80-9
+    model: AK80-9-v3
     direction: 1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -127,7 +128,7 @@ joints:
   - name: l_ankle_pitch
     human_joint: ankle_angle_l
     id: 11
-    model: AK80-9
+    model: AK80-9-v3
     direction: 1
     zero_offset: 0.0
     gear_ratio: 1.0
@@ -138,7 +139,7 @@ joints:
   - name: l_ankle_roll
     human_joint: subtalar_angle_l
     id: 12
-    model: AK80-9
+    model: AK80-9-v3
     direction: -1
     zero_offset: 0.0
     gear_ratio: 1.0

@@ -1,0 +1,387 @@
+"""Control loop: on an in-test fake bus, then end to end on the simulated Dynamixel and CAN buses
+(real dynamixel-sdk / python-can underneath), signals in a subprocess, recording after kill -9."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from muscleik.drivers import ActuatorInfo, ActuatorState, Bus, NoReply, create_bus
+from muscleik.inputs import TrajectorySource, open_input, parse_trajectory
+from muscleik.loop import ControlLoop, LoopOptions
+from muscleik.rig import load_rig
+from muscleik.targets import SolveResult, Targets
+
+DXL = load_rig("dynamixel_leg", calibration=False)
+CAN = load_rig("can_leg", calibration=False)
+
+
+# ----------------------------------------------------------------------------- test doubles
+class FakeSolver:
+    """Test double for the IK: joints are a smooth function of the pelvis offset."""
+
+    def __init__(self, names, nan_after: int | None = None):
+        self.joint_names = tuple(names)
+        self.steps = 0
+        self.nan_after = nan_after
+
+    def posture(self, p) -> dict:
+        x, y, z = (float(v) for v in np.nan_to_num(np.asarray(p, float)))
+        j = {h: 0.0 for h in self.joint_names}
+        for s, sign in (("r", 1), ("l", -1)):
+            j[f"knee_angle_{s}"] = 0.2 - 4.0 * z
+            j[f"hip_flexion_{s}"] = 0.1 - 2.0 * z + 1.0 * x
+            j[f"ankle_angle_{s}"] = 1.5 * z
+            j[f"hip_adduction_{s}"] = sign * 2.0 * y
+        return j
+
+    def reset(self) -> SolveResult:
+        self.steps = 0
+        return SolveResult(self.posture((0, 0, 0)))
+
+    def step(self, targets: Targets) -> SolveResult:
+        self.steps += 1
+        if self.nan_after is not None and self.steps > self.nan_after:
+            return SolveResult({h: math.nan for h in self.joint_names})
+        return SolveResult(self.posture(targets.pelvis_offset))
+
+
+class FakeBus(Bus):
+    """In-test ideal bus: positions jump to the goal; records every call; optional fault."""
+
+    name = "fake"
+
+    def __init__(self, actuators, present=None, torque_on=False, fail_at_write: int | None = None, fail_id=5):
+        super().__init__(actuators)
+        self.pos = np.array([0.0 if present is None else present[i] for i in self.ids])
+        self.goal = self.pos.copy()
+        self.torque = {i: torque_on for i in self.ids}
+        self.calls: list[str] = []
+        self.writes: list[np.ndarray] = []
+        self.fail_at_write = fail_at_write
+        self.fail_id = fail_id
+
+    def open(self): self.calls.append("open")
+    def close(self): self.calls.append("close"); self.torque = {i: False for i in self.ids}
+    def scan(self): return [ActuatorInfo(i, 0, None) for i in self.ids]
+    def ping(self, i): return ActuatorInfo(i, 0, None)
+    def configure(self): self.calls.append("configure")
+    def torque_enabled(self): return dict(self.torque)
+
+    def sync_goal_to_present(self):
+        self.calls.append("sync")
+        self.goal = self.pos.copy()
+        return self.pos.copy()
+
+    def enable_torque(self):
+        assert self.calls[-1] == "sync", "torque enabled without syncing goal to present"
+        self.calls.append("enable")
+        self.torque = {i: True for i in self.ids}
+
+    def disable_torque(self):
+        self.calls.append("disable")
+        self.torque = {i: False for i in self.ids}
+        return []
+
+    def write_positions(self, positions):
+        if self.fail_at_write is not None and len(self.writes) >= self.fail_at_write:
+            raise NoReply("no status packet", self.fail_id)
+        sent = self.clamp(positions)
+        self.writes.append(sent.copy())
+        self.goal = sent
+        self.pos = sent.copy()
+        return sent
+
+    def read_state(self):
+        n = len(self.ids)
+        return ActuatorState(self.ids, self.pos.copy(), np.zeros(n), np.zeros(n), np.zeros(n, int),
+                             np.full(n, 30.0), np.full(n, 12.0), time.monotonic())
+
+
+class StaleAfter:
+    """Input that stops producing after `n` reads (a dead UDP sender)."""
+
+    finished = False
+
+    def __init__(self, n):
+        self.n = n
+
+    def read(self):
+        self.n -= 1
+        return Targets(pelvis_offset=np.array([0.0, 0.0, -0.05]), stamp=time.monotonic()) if self.n >= 0 else None
+
+    def close(self):
+        pass
+
+
+def quick_squat(depth=0.1, down=1.0, total=2.0):
+    return parse_trajectory({"interpolation": "smooth", "keyframes": [
+        {"t": 0, "pelvis": [0, 0, 0]}, {"t": down, "pelvis": [0, 0, -depth]}, {"t": total, "pelvis": [0, 0, 0]}]})
+
+
+def read_record(path: Path):
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[0], rows[1:]
+
+
+# ----------------------------------------------------------------------------- fake bus
+def test_follows_trajectory_on_fake_bus(tmp_path):
+    bus = FakeBus(DXL.actuator_specs())
+    rec = tmp_path / "r.csv"
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), TrajectorySource(quick_squat()),
+                        LoopOptions(rate_hz=200, record=rec, startup_speed=1.0)).run()
+    assert stats["stop_reason"] == "input finished"
+    assert stats["faults"] == [] and stats["torque_off_at_exit"]
+    assert bus.calls[:4] == ["open", "configure", "sync", "enable"]
+    assert bus.calls[-2:] == ["disable", "close"]
+    header, rows = read_record(rec)
+    assert len(rows) == stats["ticks"] > 300
+    k = header.index("r_knee.cmd")
+    knee = np.array([float(r[k]) for r in rows])
+    assert knee.max() == pytest.approx(0.2 + 0.4, abs=0.01)  # bottom of the squat reached
+    # every written command inside actuator limits and the per-tick rate limit
+    w = np.array(bus.writes)
+    lo = np.array([s.min_rad for s in DXL.actuator_specs()])
+    hi = np.array([s.max_rad for s in DXL.actuator_specs()])
+    assert np.all(w >= lo) and np.all(w <= hi)
+    assert np.all(np.abs(np.diff(w, axis=0)) <= DXL.max_velocity / 200 + 1e-9)
+    for key in ("ticks", "rate_hz", "tick_ms", "overruns", "ik_ms", "max_tracking_error_rad", "faults",
+                "torque_off_at_exit", "record"):
+        assert key in stats
+    assert set(stats["tick_ms"]) == {"median", "p99", "max"} and set(stats["ik_ms"]) == {"median", "p99"}
+
+
+def test_refuses_when_torque_already_on():
+    bus = FakeBus(DXL.actuator_specs(), torque_on=True)
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), TrajectorySource(quick_squat()),
+                        LoopOptions(duration_s=1)).run()
+    assert stats["faults"][0]["kind"] == "startup" and "torque is already on" in stats["faults"][0]["message"]
+    assert bus.writes == [] and "enable" not in bus.calls
+    bus = FakeBus(DXL.actuator_specs(), torque_on=True)
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), TrajectorySource(quick_squat()),
+                        LoopOptions(duration_s=0.2, allow_torque_on=True)).run()
+    assert stats["faults"] == [] and bus.writes
+
+
+def test_refuses_joint_outside_limits():
+    present = {i: 0.0 for i in DXL.ids}
+    present[DXL.ids[3]] = -0.5  # knee at -0.5 rad, limits [0, 2]
+    bus = FakeBus(DXL.actuator_specs(), present=present)
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), TrajectorySource(quick_squat()),
+                        LoopOptions(duration_s=1)).run()
+    f = stats["faults"][0]
+    assert f["kind"] == "startup" and f["actuator_id"] == DXL.ids[3] and "r_knee" in f["message"]
+    assert bus.writes == []
+
+
+def test_startup_moves_slowly_to_first_target():
+    bus = FakeBus(DXL.actuator_specs())
+    ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), TrajectorySource(quick_squat()),
+                LoopOptions(rate_hz=200, duration_s=0.5, startup_speed=0.2)).run()
+    w = np.array(bus.writes)
+    k = DXL.human_joints.index("knee_angle_r")
+    # knee from 0 to the start posture 0.2 rad at 0.2 x 3 rad/s: ~0.33 s, 3 mrad per tick
+    assert np.abs(np.diff(w[:50, k])).max() <= 0.2 * 3.0 / 200 + 1e-9
+    assert w[0, k] > 0 and w[40, k] < 0.2
+
+
+def test_bus_fault_stops_commanding_and_names_actuator():
+    bus = FakeBus(DXL.actuator_specs(), fail_at_write=50, fail_id=7)
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), TrajectorySource(quick_squat()),
+                        LoopOptions(duration_s=5)).run()
+    assert len(bus.writes) == 50  # nothing written after the failing transaction
+    assert stats["stop_reason"] == "fault"
+    f = stats["faults"][0]
+    assert f["actuator_id"] == 7 and f["kind"] == "no-reply" and f["time_s"] > 0
+    assert bus.calls[-2:] == ["disable", "close"]
+
+
+def test_nan_from_solver_holds_then_parks():
+    bus = FakeBus(DXL.actuator_specs())
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints, nan_after=20), TrajectorySource(quick_squat()),
+                        LoopOptions(rate_hz=200, duration_s=2.0, hold_after_s=0.05, park_after_s=0.3,
+                                    startup_speed=1.0)).run()
+    assert stats["modes"].get("hold", 0) > 0 and stats["modes"].get("park", 0) > 0
+    w = np.array(bus.writes)
+    assert np.all(np.isfinite(w))
+    assert w[-1] == pytest.approx(DXL.to_actuators(DXL.parking_vector()), abs=1e-6)
+
+
+def test_stale_input_watchdog():
+    bus = FakeBus(DXL.actuator_specs())
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), StaleAfter(40),
+                        LoopOptions(rate_hz=200, duration_s=2.0, hold_after_s=0.1, park_after_s=0.5,
+                                    startup_speed=1.0)).run()
+    assert stats["modes"]["hold"] >= 0.3 * 200  # between 0.1 s and 0.5 s of staleness
+    assert stats["modes"]["park"] > 0
+    assert stats["faults"] == [] and stats["torque_off_at_exit"]
+
+
+def test_input_estop_disables_torque():
+    class EstopAt:
+        finished = False
+
+        def __init__(self):
+            self.k = 0
+
+        def read(self):
+            self.k += 1
+            return Targets(stamp=time.monotonic(), estop=self.k > 30)
+
+        def close(self):
+            pass
+
+    bus = FakeBus(DXL.actuator_specs())
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), EstopAt(), LoopOptions(duration_s=5)).run()
+    assert stats["stop_reason"] == "estop" and stats["torque_off_at_exit"]
+    assert not any(bus.torque.values())
+    assert stats["ticks"] < 100
+
+
+# ----------------------------------------------------------------------------- simulated buses
+def _sim_run(rig, faults=(), duration=None, tmp_path=None, traj=None):
+    from muscleik.sim import FaultSpec, start_twin
+
+    specs = rig.actuator_specs()
+    rec = tmp_path / "rec.csv" if tmp_path else None
+    twin = start_twin(rig.bus.driver, specs, [FaultSpec.parse(f) for f in faults])
+    with twin:
+        bus = create_bus(rig.bus.driver, specs, **{**rig.bus.params, **twin.bus_params})
+        stats = ControlLoop(rig, bus, FakeSolver(rig.human_joints), TrajectorySource(traj or quick_squat()),
+                            LoopOptions(duration_s=duration, record=rec, startup_speed=0.5)).run()
+        torque_after = _twin_torque(rig, twin)
+    return stats, torque_after, rec
+
+
+def _twin_torque(rig, twin) -> dict[int, bool]:
+    """Torque state read from the simulation itself (not through the driver)."""
+    if rig.bus.driver == "dynamixel":
+        return {i: bool(twin.value(i, "torque_enable")) for i in rig.ids}
+    return {i: bool(twin.nodes[i].motor_mode) for i in rig.ids}
+
+
+@pytest.mark.parametrize("rig", [DXL, CAN], ids=["dynamixel", "can"])
+def test_sim_squat_follows(rig, tmp_path):
+    stats, torque, rec = _sim_run(rig, tmp_path=tmp_path)
+    assert stats["faults"] == [], stats["faults"]
+    assert stats["stop_reason"] == "input finished"
+    assert stats["torque_off_at_exit"] and not any(torque.values())
+    assert stats["max_tracking_error_rad"] < 0.05
+    header, rows = read_record(rec)
+    kc, kp = header.index("l_knee.cmd"), header.index("l_knee.pos")
+    cmd = np.array([float(r[kc]) for r in rows])
+    pos = np.array([float(r[kp]) for r in rows])
+    assert cmd.max() == pytest.approx(0.6, abs=0.01)
+    assert np.abs(cmd - pos).max() < 0.05  # measured joint angle follows the command
+
+
+SIM_FAULTS = [
+    (DXL, "no-reply:id=3:at=0.8"),
+    (DXL, "bad-crc:id=9:at=0.8"),
+    (DXL, "hw-error:id=4:at=0.8:bits=overload"),
+    (CAN, "no-reply:id=3:at=0.8"),
+    (CAN, "over-temp:id=10:at=0.8"),
+    (CAN, "unplug:id=6:at=0.8"),
+]
+
+
+@pytest.mark.parametrize("rig,fault", SIM_FAULTS, ids=[f"{r.bus.driver}-{f.split(':')[0]}" for r, f in SIM_FAULTS])
+def test_sim_fault_ends_torque_off_with_actuator_named(rig, fault, tmp_path):
+    fid = int(fault.split("id=")[1].split(":")[0])
+    stats, torque, rec = _sim_run(rig, [fault], duration=3.0, tmp_path=tmp_path)
+    assert stats["stop_reason"] == "fault"
+    assert stats["faults"] and stats["faults"][0]["actuator_id"] == fid, stats["faults"]
+    # every actuator that still answers is torque-off; the failed one at most holds
+    assert not any(v for i, v in torque.items() if i != fid), torque
+    # no command after the fault: the last recorded tick precedes it
+    _, rows = read_record(rec)
+    t_last = float(rows[-1][0])
+    assert t_last <= stats["faults"][0]["time_s"]
+    assert t_last >= 0.5  # it did run normally before the fault
+
+
+# ----------------------------------------------------------------------------- subprocess: signals, kill -9
+CHILD = textwrap.dedent("""
+    import json, math, sys, time
+    import numpy as np
+    from muscleik.rig import load_rig
+    from muscleik.loop import ControlLoop, LoopOptions
+    from muscleik.inputs import open_input
+    from muscleik.sim import start_twin
+    from muscleik.drivers import create_bus
+    from muscleik.targets import SolveResult
+
+    class FakeSolver:  # test double for the IK
+        def __init__(self, names): self.joint_names = tuple(names)
+        def reset(self): return SolveResult({h: 0.0 for h in self.joint_names})
+        def step(self, t):
+            z = float(np.nan_to_num(t.pelvis_offset[2]))
+            return SolveResult({h: (-2.0 * z if h.startswith("knee") else 0.0) for h in self.joint_names})
+
+    rig = load_rig("dynamixel_leg", calibration=False)
+    specs = rig.actuator_specs()
+    with start_twin("dynamixel", specs, [], mode="thread") as twin:
+        bus = create_bus("dynamixel", specs, **{**rig.bus.params, **twin.bus_params})
+        stats = ControlLoop(rig, bus, FakeSolver(rig.human_joints), open_input("trajectory:squat"),
+                            LoopOptions(duration_s=60, record=sys.argv[1])).run()
+        stats["twin_torque"] = [int(twin.value(i, "torque_enable")) for i in rig.ids]
+    print(json.dumps(stats, default=float))
+""")
+
+
+def _start_child(tmp_path):
+    script = tmp_path / "child.py"
+    script.write_text(CHILD)
+    rec = tmp_path / "rec.csv"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, str(script), str(rec)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    t_end = time.monotonic() + 30
+    while time.monotonic() < t_end:
+        if rec.exists() and len(rec.read_text().splitlines()) > 100:
+            return proc, rec
+        if proc.poll() is not None:
+            pytest.fail(f"child exited early: {proc.stderr.read()}")
+        time.sleep(0.05)
+    proc.kill()
+    pytest.fail("child loop did not start recording")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_turns_torque_off(tmp_path, sig):
+    proc, rec = _start_child(tmp_path)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["stop_reason"] == sig.name
+    assert stats["torque_off_at_exit"] is True
+    assert stats["twin_torque"] == [0] * 12  # read from the emulated control tables
+
+
+def test_recording_readable_after_kill9(tmp_path):
+    proc, rec = _start_child(tmp_path)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=20)
+    header, rows = read_record(rec)
+    assert header[0] == "t_s" and len(header) == 5 + 8 * 12
+    assert len(rows) > 100
+    for r in rows:
+        assert len(r) == len(header)
+        [float(x) for x in r[2:]]  # every value parses (nan included)
+    t = np.array([float(r[0]) for r in rows])
+    assert np.all(np.diff(t) > 0)
