@@ -17,6 +17,8 @@ BENCHMARKS: dict[str, str] = {
     "dxl_cycle_thread_ms": "muscleik.benchmarks.bench_dynamixel:dxl_cycle_thread_ms",
     "dxl_cycle_process_ms": "muscleik.benchmarks.bench_dynamixel:dxl_cycle_process_ms",
     "can_cycle_ms": "muscleik.benchmarks.bench_can:can_cycle_ms",
+    "loop_200hz_tick_ms": "muscleik.benchmarks.bench_loop:loop_200hz_tick_ms",
+    "loop_500hz_tick_ms": "muscleik.benchmarks.bench_loop:loop_500hz_tick_ms",
 }
 
 
