@@ -13,6 +13,7 @@ import sys
 # Module owning each group of subcommands; a module may register several.
 COMMAND_MODULES = [
     "muscleik.commands.core",  # statics, bench
+    "muscleik.commands.experiment",  # experiment
     "muscleik.commands.rig",  # run, calibrate
     "muscleik.commands.bus",  # scan, sim-bus
 ]

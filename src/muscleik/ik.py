@@ -53,6 +53,7 @@ class IKConfig:
     max_joint_step: float = 0.1  # rad per IK step
     polygon_margin: float = 0.005  # m inside the support polygon
     contact_tol: float = CONTACT_TOL
+    heel_pad: float = 0.0  # m; > 0: compliant heel pad in the contact statics (see Statics)
 
     def __post_init__(self):
         checks = {"criterion": CRITERIA, "ground": ("contact", "prescribed"), "weight": ("newton", "normalised"),
@@ -334,7 +335,7 @@ class IK:
         self.model = model
         self.config = config
         model.set_joint_limits(config.joint_limits)
-        self.statics = Statics(model, config.ground)
+        self.statics = Statics(model, config.ground, heel_pad=config.heel_pad)
         self.q0 = model.standing_posture() if q0 is None else np.array(q0, float)
         self.reset()
 
@@ -369,7 +370,7 @@ class IK:
     def context(self, q: np.ndarray) -> StepContext:
         m = self.model
         st = m.evaluate(q, bodies=self._bodies())
-        mask = st.contact_pos[:, 2] <= self.config.contact_tol
+        mask = self.statics.contact_mask(st, self.config.contact_tol)
         res, dfdq = None, None
         if self.config.criterion == "muscle":
             res = self.statics.solve(st, mask)
@@ -416,7 +417,7 @@ class IK:
             if moved < 1e-7:
                 break
         st = self.model.evaluate(self.q, bodies=self._bodies())
-        res = self.statics.solve(st, st.contact_pos[:, 2] <= self.config.contact_tol)
+        res = self.statics.solve(st, self.statics.contact_mask(st, self.config.contact_tol))
         perr = task.error(st)
         if perr > 1e-3 and "not met" not in status:
             status = f"pelvis task not met ({perr * 1000:.1f} mm short)"

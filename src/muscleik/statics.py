@@ -82,18 +82,31 @@ class Statics:
     """Static optimisation on a `Model`; keeps the last active set to warm-start the next solve."""
 
     def __init__(self, model: Model, ground: str = "contact", *, contact_weight: float = 1e-4,
-                 friction: float = FRICTION):
+                 friction: float = FRICTION, heel_pad: float = 0.0, pad_stiffness: float = 2e5):
         if ground not in GROUND_MODELS:
             raise ValueError(f"unknown ground model {ground!r}; choose one of {', '.join(GROUND_MODELS)}")
         self.model = model
         self.ground = ground
         self.contact_weight = contact_weight
         self.D = pyramid_basis(friction)
+        # Compliant heel pad (contact model only): a heel point within `heel_pad` metres of the
+        # floor can carry a normal force up to pad_stiffness·(heel_pad − z), so the heel unloads
+        # gradually as it rises instead of dropping out of the contact set at once.
+        if heel_pad < 0 or (heel_pad > 0 and ground != "contact"):
+            raise ValueError("heel_pad must be ≥ 0 m and needs the contact ground model")
+        self.heel_pad = heel_pad
+        self.pad_stiffness = pad_stiffness
+        self._is_heel = np.array([c.kind == "heel" for c in model.contacts], bool)
         self._warm: tuple | None = None  # (key, sense)
 
     # ------------------------------------------------------------------ problem data
     def contact_mask(self, st: State, tol: float = CONTACT_TOL) -> np.ndarray:
-        return st.contact_pos[:, 2] <= tol
+        """Points that may carry force: on the floor (within `tol`), heels within the pad."""
+        z = st.contact_pos[:, 2]
+        mask = z <= tol
+        if self.heel_pad > 0:
+            mask |= self._is_heel & (z < self.heel_pad)
+        return mask
 
     def prescribed_contact_forces(self, st: State, mask: np.ndarray) -> np.ndarray:
         """Ground force per point for the `prescribed` model: weight split by the lever rule.
@@ -134,7 +147,10 @@ class Statics:
         return forces
 
     def problem(self, st: State, mask: np.ndarray):
-        """(A, b, lower, upper, rows, contact columns) of the QP at state `st` with contact `mask`."""
+        """(A, b, lower, upper, rows, n_muscles) of the QP at state `st` with contact `mask`.
+
+        `self._ineq(st, mask)` gives the extra inequality rows C x ≤ d (heel pad capacity).
+        """
         m = self.model
         nm = len(m.muscle_names)
         if self.ground == "contact":
@@ -155,6 +171,22 @@ class Statics:
             lower, upper = st.f_min.copy(), st.f_max.copy()
         return A, b, lower, upper, rows, nm
 
+    def _ineq(self, st: State, mask: np.ndarray, nx: int, nm: int):
+        """Heel-pad capacity rows: Σ β (the normal force) of a heel point ≤ k·(pad − z)."""
+        if self.heel_pad <= 0 or self.ground != "contact":
+            return np.zeros((0, nx)), np.zeros(0)
+        idx = np.flatnonzero(mask)
+        rows, rhs = [], []
+        for j, i in enumerate(idx):
+            if self._is_heel[i]:
+                r = np.zeros(nx)
+                r[nm + 4 * j: nm + 4 * j + 4] = 1.0
+                rows.append(r)
+                rhs.append(self.pad_stiffness * (self.heel_pad - st.contact_pos[i, 2]))
+        if not rows:
+            return np.zeros((0, nx)), np.zeros(0)
+        return np.array(rows), np.array(rhs)
+
     def _hessian(self, nx: int, nm: int) -> np.ndarray:
         h = np.full(nx, self.contact_weight)
         h[:nm] = 1.0 / self.model.muscle_area**2
@@ -171,19 +203,22 @@ class Statics:
         nx = A.shape[1]
         h = self._hessian(nx, nm)
         H = np.diag(h)
+        C, dvec = self._ineq(st, mask, nx, nm)
         key = (self.ground, nx, tuple(mask))
-        sense = np.zeros(nx + A.shape[0], dtype=np.int32)
-        sense[nx:] = _EQ
-        if warm and self._warm is not None and self._warm[0] == key:
+        ne = A.shape[0]
+        sense = np.zeros(nx + ne + len(dvec), dtype=np.int32)
+        sense[nx:nx + ne] = _EQ
+        if warm and self._warm is not None and self._warm[0] == key and len(self._warm[1]) == len(sense):
             sense[:nx] = self._warm[1][:nx]
-        bounds_ok = np.all(lower <= upper + 1e-9)
-        x, fval, flag, info = daqp.solve(H, np.zeros(nx), A, np.concatenate([upper, b]),
-                                         np.concatenate([lower, b]), sense)
+            sense[nx + ne:] = self._warm[1][nx + ne:]
+        bounds_ok = np.all(lower <= upper + 1e-9) and np.all(dvec >= -1e-9)
+        x, fval, flag, info = daqp.solve(H, np.zeros(nx), np.vstack([A, C]), np.concatenate([upper, b, dvec]),
+                                         np.concatenate([lower, b, np.full(len(dvec), -np.inf)]), sense)
         ok = flag == 1 and bounds_ok
         if ok:
             res = np.abs(A @ x - b).max()
             scale = max(1.0, np.abs(b).max())
-            viol = max(0.0, (lower - x).max(), (x - upper).max())
+            viol = max(0.0, (lower - x).max(), (x - upper).max(), (C @ x - dvec).max(initial=0.0))
             ok = res <= 1e-6 * scale and viol <= 1e-6 * max(1.0, np.abs(upper[np.isfinite(upper)]).max())
         k = len(m.contacts)
         cf = np.zeros((k, 3))
@@ -202,6 +237,8 @@ class Statics:
         new_sense[:nx] = 0
         new_sense[:nx][at_lo] = _ACTIVE | _LOWER
         new_sense[:nx][at_up] = _ACTIVE
+        if len(dvec):
+            new_sense[nx + ne:] = np.where(np.abs(C @ x - dvec) <= 1e-7 * np.maximum(1, np.abs(dvec)), _ACTIVE, 0)
         self._warm = (key, new_sense)
         if self.ground == "contact":
             beta = x[nm:].reshape(-1, 4)
@@ -266,6 +303,10 @@ class Statics:
         A, b, lower, upper, rows, nm = self.problem(st, mask)
         x, lam = res.x, res.multipliers
         nx = A.shape[1]
+        C, dvec = self._ineq(st, mask, nx, nm)
+        act = (res.sense[nx + A.shape[0]:] & _ACTIVE).astype(bool) if len(dvec) else np.zeros(0, bool)
+        A = np.vstack([A, C[act]])
+        b = np.concatenate([b, dvec[act]])
         fixed = np.zeros(nx, bool)
         fixed[: nm] = res.active_lower | res.active_upper
         if self.ground == "contact":
@@ -294,6 +335,9 @@ class Statics:
             e[c] = step
             stp = m.evaluate(m.integrate(q, e))
             A2, b2, lo2, up2, _, _ = self.problem(stp, mask)
+            C2, d2 = self._ineq(stp, mask, nx, nm)
+            A2 = np.vstack([A2, C2[act]])
+            b2 = np.concatenate([b2, d2[act]])
             dA = (A2 - A) / step
             db = (b2 - b) / step
             with np.errstate(invalid="ignore"):

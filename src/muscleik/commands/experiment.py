@@ -1,0 +1,110 @@
+"""`muscleik experiment squat|pelvis-forward|squat-matrix`."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("experiment", help="the paper's Section 5 experiments (squat, loaded squat, pelvis forward)")
+    p.add_argument("name", choices=("squat", "pelvis-forward", "squat-matrix"))
+    p.add_argument("--load", default=None, metavar="SEGMENT=KG", help="added mass, e.g. chest=40")
+    p.add_argument("--depth", type=float, default=None, help="pelvis travel, m (default 0.28 squat, 0.10 forward)")
+    p.add_argument("--step", type=float, default=0.01, help="pelvis travel per frame, m")
+    p.add_argument("--criterion", choices=("muscle", "min_norm", "weighted"), default="muscle")
+    p.add_argument("--ground", choices=("contact", "prescribed"), default="contact")
+    p.add_argument("--weight", choices=("newton", "normalised"), default="normalised")
+    p.add_argument("--pelvis", choices=("xyz", "height"), default="xyz")
+    p.add_argument("--pelvis-orientation", choices=("free", "fixed"), default="free")
+    p.add_argument("--joint-limits", choices=("on", "off"), default="on")
+    p.add_argument("--lower-rows", choices=("hard", "off"), default="hard", help="the f ≥ f_min force-bound rows")
+    p.add_argument("--heel-pad", type=float, default=0.0, metavar="M", help="compliant heel pad thickness, m (0 = rigid)")
+    p.add_argument("--out", type=Path, default=Path("out/experiments"), help="output directory")
+    p.add_argument("--no-compare", action="store_true", help="skip the min_norm run beside it")
+    p.add_argument("--json", action="store_true", help="print the JSON summary to stdout")
+    p.set_defaults(func=cmd_experiment)
+
+
+def _progress(label):
+    def show(k, n):
+        print(f"\r{label}: frame {k}/{n}", end="" if k < n else "\n", file=sys.stderr, flush=True)
+
+    return show
+
+
+def cmd_experiment(args) -> int:
+    from muscleik import experiments as ex
+    from muscleik.ik import IKConfig
+    from muscleik.model import Load, ModelError
+
+    if args.name == "squat-matrix":
+        return _matrix(args)
+    try:
+        load = Load.parse(args.load) if args.load else None
+        cfg = IKConfig(criterion=args.criterion, ground=args.ground, weight=args.weight, pelvis=args.pelvis,
+                       pelvis_orientation=args.pelvis_orientation, joint_limits=args.joint_limits == "on",
+                       lower_rows=args.lower_rows, heel_pad=args.heel_pad)
+        depth = args.depth if args.depth is not None else (0.28 if args.name == "squat" else 0.10)
+        kw = dict(depth=depth, step=args.step, load_kg=load.mass if load else 0.0,
+                  load_segment=load.segment if load else "chest")
+        runs = {args.criterion: ex.run_experiment(args.name, config=cfg, progress=_progress(args.criterion), **kw)}
+        if not args.no_compare and args.criterion != "min_norm":
+            base = IKConfig(criterion="min_norm", pelvis=args.pelvis, pelvis_orientation=args.pelvis_orientation,
+                            joint_limits=args.joint_limits == "on")
+            runs["min_norm"] = ex.run_experiment(args.name, config=base, progress=_progress("min_norm"), **kw)
+    except (ModelError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = ex.summary(runs[args.criterion])
+    if "min_norm" in runs and args.criterion != "min_norm":
+        out["min_norm"] = ex.summary(runs["min_norm"])
+    tag = f"{args.name}_{args.criterion}" + (f"_{load.segment}{load.mass:g}kg" if load else "")
+    out_dir = args.out / tag
+    out["outputs"] = ex.write_outputs(runs, out_dir)
+    (out_dir / "summary.json").write_text(json.dumps(out, indent=2))
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        _print(out)
+    return 0
+
+
+def _print(s: dict) -> None:
+    h = s["heel_rise_m"]
+    print(f"{s['experiment']} ({s['criterion']}, load {s['load_kg']:g} kg, {s['frames']} frames, "
+          f"{s['seconds']:.1f} s, IK step median {s['ik_step_ms_median']:.2f} ms)")
+    print(f"  heel rise at the end: left {1000 * h['left']:.1f} mm, right {1000 * h['right']:.1f} mm")
+    if s["heel_lift_pelvis_drop_m"] is not None:
+        print(f"  heels left the floor at pelvis drop {100 * s['heel_lift_pelvis_drop_m']:.0f} cm, "
+              f"ankle {s['heel_lift_ankle_deg']:.1f} deg (limit {s['ankle_limit_deg']:.0f} deg)")
+    else:
+        print("  heels never left the floor")
+    print(f"  COM {100 * s['com_ap_m']:.1f} cm in front of the heel line; toe drift {1000 * s['toe_drift_m']:.2f} mm; "
+          f"pelvis error {1000 * s['pelvis_error_m']:.2f} mm; bound violation {100 * s['max_bound_violation']:.2f} %")
+    if "min_norm" in s:
+        mh = s["min_norm"]["heel_rise_m"]
+        print(f"  min_norm beside it: heel rise {1000 * max(mh.values()):.1f} mm, COM {100 * s['min_norm']['com_ap_m']:.1f} cm")
+    print(f"  outputs: {', '.join(str(v) for v in s['outputs'].values())}")
+
+
+def _matrix(args) -> int:
+    from muscleik import experiments as ex
+
+    depth = args.depth if args.depth is not None else 0.28
+
+    def prog(i, n, load):
+        print(f"\rsquat-matrix: variant {i + 1}/{n}, load {load:g} kg", end="", file=sys.stderr, flush=True)
+
+    rows = ex.run_matrix(depth=depth, step=args.step, progress=prog)
+    print(file=sys.stderr)
+    table = ex.matrix_markdown(rows)
+    doc = Path("docs/experiments.md")
+    if doc.parent.exists():
+        ex.update_experiments_doc(doc, table, f"Depth {depth:.2f} m in {args.step * 100:.0f} cm frames; criterion muscle; "
+                                  "(1) = unloaded heel rise ≥ 20 mm; (2) = 40 kg heel rise ≤ 5 mm and COM ≥ 1 cm nearer the heels.")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "squat_matrix.json").write_text(json.dumps(rows, indent=2))
+    print(json.dumps(rows, indent=2) if args.json else table)
+    return 0
