@@ -49,8 +49,6 @@ def _bench(rate_hz: float, duration_s: float) -> dict:
         opts = LoopOptions(rate_hz=rate_hz, duration_s=duration_s, record=Path(tmp) / "bench.csv",
                            startup_speed=1.0, handle_signals=False)
         stats = ControlLoop(rig, bus, solver, open_input("trajectory:squat"), opts).run()
-    if stats["faults"]:
-        raise RuntimeError(f"loop benchmark faulted: {stats['faults']}")
     t = stats["tick_ms"]
     return {
         "median": t["median"], "p99": t["p99"], "max": t["max"], "n": stats["ticks"],
@@ -58,6 +56,8 @@ def _bench(rate_hz: float, duration_s: float) -> dict:
         "ik_ms_median": stats["ik_ms"]["median"], "ik_ms_p99": stats["ik_ms"]["p99"],
         "solver": solver_name, "servos": len(specs), "bus": "dynamixel (emulated servos on a pty)",
         "duration_s": duration_s, "unit": "ms",
+        # a fault (e.g. a reply timeout on an overloaded machine) ends the run early; say so
+        "faults": stats["faults"], "stop_reason": stats["stop_reason"],
     }
 
 
