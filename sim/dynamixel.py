@@ -53,6 +53,7 @@ class Servo:
 
     def __init__(self, servo_id: int, model: Model, now: float = 0.0, position_ticks: float = 2048.0):
         self.model = model
+        self._at_rest = False
         self.table = bytearray(model.table_size)
         self._reset_fields(keep_id=False)
         self.set("id", servo_id)
@@ -93,6 +94,7 @@ class Servo:
     def set(self, name: str, value: int) -> None:
         f = self.model[name]
         self._raw_write(f.address, f.size, int(value))
+        self._at_rest = False
 
     def _resolve(self, address: int) -> int:
         """Indirect data addresses read/write the address their indirect address points at."""
@@ -128,6 +130,7 @@ class Servo:
             return err
         torque_before = self.table[64]
         self.table[:] = staged
+        self._at_rest = False
         if self.table[64] and not torque_before and self.get("hardware_error_status") & self.get("shutdown"):
             self.table[64] = 0  # a shut-down servo refuses torque until rebooted
             return P.ERR_RESULT_FAIL
@@ -157,9 +160,13 @@ class Servo:
         self.t = now
         if dt <= 0:
             return
+        if self._at_rest:  # nothing moves and nothing was written since the last publish
+            self._raw_write(120, 2, int(now * 1000) % 32768)
+            return
         if not self.table[64]:
             self.vel, self.acc = 0.0, 0.0
             self._publish()
+            self._at_rest = True
             return
         goal = float(self.get("goal_position"))
         pv = self.get("profile_velocity") or self.get("velocity_limit") or 1023
@@ -187,6 +194,7 @@ class Servo:
                 self.pos = nxt
         self.acc = (self.vel - v0) / dt
         self._publish()
+        self._at_rest = self.vel == 0.0 and v0 == 0.0 and self.pos == goal
 
     def _publish(self) -> None:
         vel_counts = self.vel * 60.0 / TICKS_PER_REV / _RPM_UNIT
@@ -205,6 +213,7 @@ class Servo:
 
     # ---------------------------------------------------------------- events
     def raise_hardware_error(self, bits: int) -> None:
+        self._at_rest = False
         self.set("hardware_error_status", self.get("hardware_error_status") | bits)
         if bits & self.get("shutdown"):
             self.table[64] = 0
@@ -271,6 +280,8 @@ class Emulator:
         self.faults.clear()
 
     def _active(self, now: float, servo_id: int, kind: str) -> FaultSpec | None:
+        if not self.faults:
+            return None
         for f in self.faults:
             if f.spec.actuator_id == servo_id and f.spec.kind == kind and now - self.start >= f.spec.at_s:
                 return f.spec
@@ -294,8 +305,9 @@ class Emulator:
     def _present(self, now: float, servo_id: int) -> Servo | None:
         """The servo if it is on the bus (not unplugged) at `now`."""
         s = self.servos.get(servo_id)
-        if s is None or self._active(now, servo_id, "unplug"):
+        if s is None or (self.faults and self._active(now, servo_id, "unplug")):
             return None
+        s.update(now)  # motion is integrated lazily, up to each access
         return s
 
     # ---------------------------------------------------------------- replies
@@ -319,9 +331,8 @@ class Emulator:
         now = self.clock() if now is None else now
         out: list[tuple[float, bytes]] = []
         for item in self.parser.feed(data, now):
-            self._apply_state_faults(now)
-            for s in self.servos.values():
-                s.update(now)
+            if self.faults:
+                self._apply_state_faults(now)
             if isinstance(item, P.BadCrc):
                 s = self._present(now, item.id)
                 if s is not None and item.id != P.BROADCAST_ID:
@@ -480,14 +491,18 @@ class Emulator:
         length_field = 1 + (length + 4) * n  # as announced for the full chain
         raw = bytearray(P.HEADER) + bytes([P.BROADCAST_ID, length_field & 0xFF, length_field >> 8, P.INST_STATUS])
         bad = False
+        crc = P.crc16(raw)
         for k, (s, err, data) in enumerate(blocks):
-            raw += bytes([s.status_error(err), s.id]) + data
+            block = bytes([s.status_error(err), s.id]) + data
+            raw += block
+            crc = P.crc16(block, crc)  # running CRC of the packet so far
             bad = bad or self._active(now, s.id, "bad-crc") is not None
-            crc = P.crc16(P.HEADER + bytes(raw[4:7]) + P.stuff(raw[7:]))
-            if bad:
-                crc ^= 0xFFFF
-            raw += bytes([crc & 0xFF, crc >> 8])
+            c = crc ^ 0xFFFF if bad else crc
+            raw += bytes([c & 0xFF, c >> 8])
+            crc = P.crc16(raw[-2:], crc)
         if len(blocks) == n:
+            if b"\xff\xff\xfd" not in raw[7:-2]:
+                return [(delay, bytes(raw))]
             # stuff the body and recompute the length and final CRC over the stuffed bytes
             body = P.stuff(raw[7:-2])
             lf = len(body) + 2
@@ -596,6 +611,8 @@ def _control(emu: Emulator, msg: tuple, reply) -> bool:
             reply(None)
         elif op == "table":
             reply(bytes(emu.servos[msg[1]].table))
+        elif op == "elapsed":
+            reply(emu.clock() - emu.start)
         elif op == "packets_seen":
             reply(emu.packets_seen)
         else:
@@ -694,6 +711,10 @@ class DynamixelTwin:
 
     def table(self, servo_id: int) -> bytes:
         return self._call("table", servo_id)
+
+    def elapsed(self) -> float:
+        """Seconds since the emulator started (the origin of every fault's `at_s`)."""
+        return self._call("elapsed")
 
     def packets_seen(self) -> int:
         return self._call("packets_seen")

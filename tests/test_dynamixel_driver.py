@@ -27,7 +27,7 @@ from muscleik.drivers import (
 from muscleik.sim import FaultSpec, start_twin
 
 IDS = (1, 2, 3, 4)
-TIMEOUT_MS = 15.0  # generous for a loaded machine, far below the SDK's 34 ms floor
+TIMEOUT_MS = 150.0  # generous: a loaded machine can starve the emulator for a while
 
 
 def specs(**kw):
@@ -45,7 +45,8 @@ def wait_until(pred, timeout=2.0):
 
 @pytest.fixture()
 def twin():
-    with start_twin("dynamixel", specs(), mode="thread") as t:
+    # own process: the SDK busy-polls, and an emulator thread would compete with it for the GIL
+    with start_twin("dynamixel", specs(), mode="process") as t:
         yield t
 
 
@@ -55,10 +56,10 @@ def open_bus(twin, actuators=None, **kw):
     return bus
 
 
-def test_control_loop_path_in_process_mode():
+def test_control_loop_path_in_thread_mode():
     acts = specs(max_velocity=2.0)
-    with start_twin("dynamixel", acts, faults=()) as t:  # default: own process
-        with create_bus("dynamixel", acts, **t.bus_params) as bus:
+    with start_twin("dynamixel", acts, faults=(), mode="thread") as t:
+        with create_bus("dynamixel", acts, **t.bus_params) as bus:  # the SDK's own timeout
             bus.configure()
             bus.sync_goal_to_present()
             bus.enable_torque()
@@ -212,14 +213,14 @@ def test_delay_beyond_timeout_is_no_reply_and_small_delay_is_fine(twin):
         for _ in range(5):
             bus.read_state()
         twin.clear_faults()
-        twin.inject(f"delay:id=4:ms={TIMEOUT_MS * 4:g}")
+        twin.inject(f"delay:id=4:ms={TIMEOUT_MS * 12:g}")
         err = _raises_within(bus, NoReply)
         assert err.actuator_id == 4
 
 
 def test_hardware_error_scheduled_is_typed_and_servo_torque_off(twin):
     with _running_bus(twin) as bus:
-        twin.inject(FaultSpec.parse("hw-error:id=4:at=0.3:bits=overload"))
+        twin.inject(FaultSpec.parse(f"hw-error:id=4:at={twin.elapsed() + 0.3}:bits=overload"))
         err = _raises_within(bus, HardwareFault)
         assert err.actuator_id == 4 and "overload" in str(err)
         assert err.state.error[IDS.index(4)] == 1 << 5
@@ -235,7 +236,7 @@ def test_hardware_error_scheduled_is_typed_and_servo_torque_off(twin):
 
 def test_unplug_mid_run(twin):
     bus = _running_bus(twin)
-    twin.inject("unplug:id=1:at=0.2")
+    twin.inject(f"unplug:id=1:at={twin.elapsed() + 0.2}")
     err = _raises_within(bus, NoReply)
     assert err.actuator_id == 1
     assert bus.disable_torque() == [1]

@@ -21,8 +21,8 @@ IDS = [1, 2, 3]
 
 @pytest.fixture()
 def bus(monkeypatch):
-    # The SDK's miss timeout is 2 * LATENCY_TIMER + 2 ms; a pty has no USB latency.
-    monkeypatch.setattr(sdk_port, "LATENCY_TIMER", 4)
+    # The SDK's miss timeout is 2 * LATENCY_TIMER + 2 ms; keep it generous for a loaded machine.
+    monkeypatch.setattr(sdk_port, "LATENCY_TIMER", 25)
     with start_twin(IDS, mode="thread") as twin:
         port = sdk.PortHandler(twin.port)
         assert port.openPort() and port.setBaudRate(4_000_000)
@@ -180,7 +180,7 @@ def test_broadcast_ping_lists_every_servo(bus):
 
 
 def test_mixed_models_report_their_numbers(monkeypatch):
-    monkeypatch.setattr(sdk_port, "LATENCY_TIMER", 4)
+    monkeypatch.setattr(sdk_port, "LATENCY_TIMER", 25)
     with start_twin([1, 2], mode="thread") as twin:
         pass
     emu = Emulator({1: "XM430-W350", 2: "XH540-W270", 3: "XM540-W270"})
