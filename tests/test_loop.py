@@ -385,3 +385,89 @@ def test_recording_readable_after_kill9(tmp_path):
         [float(x) for x in r[2:]]  # every value parses (nan included)
     t = np.array([float(r[0]) for r in rows])
     assert np.all(np.diff(t) > 0)
+
+
+# ----------------------------------------------------------------------------- CLI: run, calibrate
+def _squat_file(tmp_path) -> Path:
+    p = tmp_path / "quick.yaml"
+    p.write_text(yaml.safe_dump({"interpolation": "smooth", "keyframes": [
+        {"t": 0, "pelvis": [0, 0, 0]}, {"t": 0.8, "pelvis": [0, 0, -0.1]}, {"t": 1.5, "pelvis": [0, 0, 0]}]}))
+    return p
+
+
+@pytest.fixture
+def fake_ik(monkeypatch):
+    import muscleik.commands.rig as cmd
+
+    monkeypatch.setattr(cmd, "make_solver", lambda criterion, rate: FakeSolver(DXL.human_joints))
+
+
+def test_cli_run_clean_and_fault(tmp_path, fake_ik, capsys):
+    from muscleik.cli import main
+
+    traj = _squat_file(tmp_path)
+    rec = tmp_path / "run.csv"
+    rc = main(["run", "dynamixel_leg", "--sim", "--input", f"trajectory:{traj}", "--record", str(rec), "--json"])
+    stats = json.loads(capsys.readouterr().out)
+    assert rc == 0 and stats["faults"] == [] and stats["torque_off_at_exit"]
+    assert stats["record"] == str(rec) and rec.exists()
+    assert json.loads(rec.with_suffix(".summary.json").read_text())["ticks"] == stats["ticks"]
+
+    rc = main(["run", "can_leg", "--sim", "--input", f"trajectory:{traj}", "--duration", "3",
+               "--sim-fault", "no-reply:id=5:at=0.5"])
+    out = capsys.readouterr().out
+    assert rc == 3
+    assert "FAULT" in out and "actuator 5" in out and "no-reply" in out
+
+
+def test_cli_run_errors(tmp_path, capsys, monkeypatch):
+    from muscleik.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("bus: {driver: nope}\njoints: []\n")
+    assert main(["run", str(bad), "--sim", "--input", "trajectory:squat"]) == 2
+    assert f"{bad}: bus.driver: unknown driver 'nope'" in capsys.readouterr().err
+    # without the IK installed, run says so instead of failing obscurely
+    monkeypatch.setitem(sys.modules, "muscleik.ik", None)
+    assert main(["run", "dynamixel_leg", "--sim", "--input", "trajectory:squat"]) == 2
+    assert "IK solver is not available" in capsys.readouterr().err
+
+
+def test_record_calibration_on_sim(tmp_path):
+    from muscleik.commands.rig import record_calibration
+    from muscleik.rig import calibration_document, write_calibration
+    from muscleik.sim import start_twin
+
+    rig = DXL
+    specs = rig.actuator_specs()
+    start = {i: 0.01 * i for i in rig.ids}  # servo positions (rad) when the zero is taken
+    with start_twin("dynamixel", specs, [], mode="thread", positions=start) as twin:
+        bus = create_bus("dynamixel", specs, **{**rig.bus.params, **twin.bus_params})
+        bus.open()
+        try:
+            bus.sync_goal_to_present()
+            bus.enable_torque()  # calibration must turn it off
+            zeros, ranges = record_calibration(rig, bus, duration_s=0.3)
+            torque = {i: twin.value(i, "torque_enable") for i in rig.ids}
+        finally:
+            bus.close()
+    assert not any(torque.values())
+    assert [zeros[j.name] for j in rig.joints] == pytest.approx([start[i] for i in rig.ids], abs=2e-3)
+    assert all(lo <= 0 <= hi for lo, hi in ranges.values())
+    cfg = tmp_path / "leg.yaml"
+    cfg.write_text(Path(rig.path).read_text())
+    write_calibration(tmp_path / "leg.calibration.yaml", calibration_document(load_rig(cfg), zeros, ranges))
+    cal = load_rig(cfg)
+    # the pose held at calibration maps to joint angle 0
+    assert cal.from_actuators([start[i] for i in cal.ids]) == pytest.approx(np.zeros(12), abs=2e-3)
+
+
+def test_cli_calibrate_sim_writes_file(tmp_path, capsys):
+    from muscleik.cli import main
+
+    out = tmp_path / "c.calibration.yaml"
+    assert main(["calibrate", "dynamixel_leg", "--sim"]) == 2  # --sim needs --output
+    assert main(["calibrate", "dynamixel_leg", "--sim", "--duration", "0.2", "--output", str(out)]) == 0
+    doc = yaml.safe_load(out.read_text())
+    assert set(doc["joints"]) == {j.name for j in DXL.joints}
+    assert all("zero_offset" in e and len(e["range_of_motion"]) == 2 for e in doc["joints"].values())
