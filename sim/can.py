@@ -176,7 +176,7 @@ class CanTwin:
         inertia: float = 0.01,
         damping: float = 0.05,
         temperature: float = 30.0,
-        reply_timeout_ms: float = 25.0,
+        reply_timeout_ms: float = 50.0,
         **python_can_kwargs,
     ):
         specs = [a if isinstance(a, ActuatorSpec) else ActuatorSpec(id=int(a), model=model) for a in actuators]

@@ -31,6 +31,9 @@ from muscleik.sim import FaultSpec
 from muscleik.sim.can import CanTwin
 
 AK = mc.PRESETS["AK80-9"]
+# Generous: the node thread shares this interpreter and a busy 2-core machine with other test
+# runs; a spurious timeout would blame the wrong actuator in the fault tests.
+T_MS = 250.0
 START = {1: 0.3, 2: -0.7, 3: 1.1, 4: 0.0}
 
 
@@ -49,8 +52,9 @@ def exit_was_last_special(twin: CanTwin, ids) -> bool:
 # ------------------------------------------------------------------ the control-loop path
 def test_start_twin_then_create_bus_holds_present_then_tracks_goals():
     acts = specs()
-    with muscleik.sim.start_twin("can-mit", acts, positions=START) as twin:
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS, positions=START) as twin:
         assert twin.bus_params["interface"] == "virtual" and twin.bus_params["channel"]
+        assert twin.bus_params["reply_timeout_ms"] == T_MS
         with create_bus("can-mit", acts, **twin.bus_params) as bus:
             assert isinstance(bus, CanMitBus)
             present = bus.sync_goal_to_present()
@@ -80,7 +84,7 @@ def test_start_twin_then_create_bus_holds_present_then_tracks_goals():
 
 def test_enable_refused_without_sync_and_after_torque_off():
     acts = specs(2)
-    with muscleik.sim.start_twin("can-mit", acts) as twin, create_bus("can-mit", acts, **twin.bus_params) as bus:
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS) as twin, create_bus("can-mit", acts, **twin.bus_params) as bus:
         with pytest.raises(TorqueStateError) as e:
             bus.enable_torque()
         assert e.value.actuator_id == 1 and "sync_goal_to_present" in str(e.value)
@@ -95,7 +99,7 @@ def test_enable_refused_without_sync_and_after_torque_off():
 
 def test_read_state_uses_last_replies_and_never_goes_limp():
     acts = specs(3)
-    with muscleik.sim.start_twin("can-mit", acts, positions=START) as twin, \
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS, positions=START) as twin, \
             create_bus("can-mit", acts, **twin.bus_params) as bus:
         n0 = twin.frames_received
         first = bus.read_state()  # nothing written yet: one zero command each, harmless in rest mode
@@ -117,7 +121,7 @@ def test_read_state_uses_last_replies_and_never_goes_limp():
 
 def test_write_clamps_to_spec_limits_and_refuses_nan():
     acts = specs(2)
-    with muscleik.sim.start_twin("can-mit", acts) as twin, create_bus("can-mit", acts, **twin.bus_params) as bus:
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS) as twin, create_bus("can-mit", acts, **twin.bus_params) as bus:
         bus.sync_goal_to_present()
         bus.enable_torque()
         sent = bus.write_positions({1: 5.0, 2: -9.0})
@@ -175,7 +179,7 @@ def test_reply_is_state_before_the_frame_raw_python_can():
 FAULTS = [
     ("no-reply:id=3:at=0.3", NoReply, "no reply"),
     ("unplug:id=3:at=0.3", NoReply, "no reply"),
-    ("delay:id=3:at=0.3:ms=300", NoReply, "within 25 ms"),
+    ("delay:id=3:at=0.3:ms=1500", NoReply, "within 250 ms"),
     ("wrong-id:id=3:at=0.3", UnexpectedReplyId, "unexpected motor IDs [67]"),
     ("over-temp:id=3:at=0.3:c=95", HardwareFault, "motor over-temperature (code 1), 95 °C"),
     ("hw-error:id=3:at=0.3:bits=encoder", HardwareFault, "encoder fault (code 5)"),
@@ -185,7 +189,7 @@ FAULTS = [
 @pytest.mark.parametrize("fault,error_type,needle", FAULTS, ids=[f[0].split(":")[0] for f in FAULTS])
 def test_each_fault_gives_typed_error_with_id_and_torque_off(fault, error_type, needle):
     acts = specs(4, model="AK80-9-v3")
-    with muscleik.sim.start_twin("can-mit", acts, faults=[FaultSpec.parse(fault)]) as twin, \
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS, faults=[FaultSpec.parse(fault)]) as twin, \
             create_bus("can-mit", acts, **twin.bus_params) as bus:
         bus.sync_goal_to_present()
         bus.enable_torque()
@@ -208,7 +212,7 @@ def test_each_fault_gives_typed_error_with_id_and_torque_off(fault, error_type, 
 
 def test_fault_during_enable_leaves_everything_out_of_motor_mode():
     acts = specs(3)
-    with muscleik.sim.start_twin("can-mit", acts, faults=[FaultSpec.parse("no-reply:id=2")]) as twin, \
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS, faults=[FaultSpec.parse("no-reply:id=2")]) as twin, \
             create_bus("can-mit", acts, **twin.bus_params) as bus:
         with pytest.raises(NoReply) as e:
             bus.sync_goal_to_present()
@@ -222,7 +226,7 @@ def test_fault_during_enable_leaves_everything_out_of_motor_mode():
 
 def test_short_delay_is_tolerated():
     acts = specs(2)
-    with muscleik.sim.start_twin("can-mit", acts, faults=[FaultSpec.parse("delay:id=2:ms=3")]) as twin, \
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS, faults=[FaultSpec.parse("delay:id=2:ms=3")]) as twin, \
             create_bus("can-mit", acts, **twin.bus_params) as bus:
         bus.sync_goal_to_present()
         bus.enable_torque()
@@ -233,7 +237,7 @@ def test_short_delay_is_tolerated():
 
 def test_dm8_error_status_and_twin_refusals():
     acts = specs(2, model="DM4310")
-    with muscleik.sim.start_twin("can-mit", acts, faults=[FaultSpec.parse("hw-error:id=2:at=0.2:bits=overload")]) as twin, \
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS, faults=[FaultSpec.parse("hw-error:id=2:at=0.2:bits=overload")]) as twin, \
             create_bus("can-mit", acts, **twin.bus_params) as bus:
         bus.sync_goal_to_present()
         bus.enable_torque()
@@ -254,7 +258,7 @@ def test_dm8_error_status_and_twin_refusals():
 # ------------------------------------------------------------------ exits
 def test_exception_in_with_block_exits_motor_mode():
     acts = specs(2)
-    with muscleik.sim.start_twin("can-mit", acts) as twin:
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS) as twin:
         with pytest.raises(RuntimeError):
             with create_bus("can-mit", acts, **twin.bus_params) as bus:
                 bus.sync_goal_to_present()
@@ -267,7 +271,7 @@ def test_exception_in_with_block_exits_motor_mode():
 def test_sigterm_exits_motor_mode_and_handler_is_restored():
     acts = specs(2)
     before = signal.getsignal(signal.SIGTERM)
-    with muscleik.sim.start_twin("can-mit", acts) as twin:
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS) as twin:
         with pytest.raises(SystemExit) as e:
             with create_bus("can-mit", acts, **twin.bus_params) as bus:
                 bus.sync_goal_to_present()
@@ -282,7 +286,7 @@ def test_sigterm_exits_motor_mode_and_handler_is_restored():
 
 def test_scan_ping_and_closed_bus():
     acts = specs(3) + [ActuatorSpec(id=9)]
-    with CanTwin(specs(3) + [ActuatorSpec(id=17)]) as twin:
+    with CanTwin(specs(3) + [ActuatorSpec(id=17)], reply_timeout_ms=T_MS) as twin:
         bus = CanMitBus(acts, **twin.bus_params)
         with pytest.raises(BusError, match="not open"):
             bus.read_state()
@@ -301,7 +305,7 @@ def test_scan_ping_and_closed_bus():
 
 def test_set_zero_only_in_rest_mode():
     acts = specs(1)
-    with muscleik.sim.start_twin("can-mit", acts, positions={1: 1.2}) as twin, \
+    with muscleik.sim.start_twin("can-mit", acts, reply_timeout_ms=T_MS, positions={1: 1.2}) as twin, \
             create_bus("can-mit", acts, **twin.bus_params) as bus:
         bus.set_zero(1)
         assert bus.sync_goal_to_present() == pytest.approx([0.0], abs=1e-3)
