@@ -151,7 +151,9 @@ class FloorContact:
     name = "floor"
 
     def rows(self, ctx: StepContext):
-        return -ctx.st.J_contact[:, 2, :], ctx.st.contact_pos[:, 2]
+        # 0.1 µm of slack: the toes points also sit in the toes-fixed equalities, and rounding in
+        # their drift correction must not make the two contradict each other.
+        return -ctx.st.J_contact[:, 2, :], np.maximum(ctx.st.contact_pos[:, 2], 0.0) + 1e-7
 
 
 class SupportPolygon:
@@ -177,18 +179,24 @@ class MuscleBounds:
 
     def __init__(self, lower: bool = True):
         self.lower = lower
+        self.n_upper_rows = 0
 
     def rows(self, ctx: StepContext):
         if ctx.dfdq is None or ctx.statics is None:
             return np.zeros((0, ctx.model.n)), np.zeros(0)
-        st, f, df = ctx.st, ctx.statics.forces, ctx.dfdq
+        st, f, df, res = ctx.st, ctx.statics.forces, ctx.dfdq, ctx.statics
         dmax = st.df_max_dL[:, None] * (-st.B.T)
         dmin = st.df_min_dL[:, None] * (-st.B.T)
-        G = [df - dmax]
-        h = [st.f_max - f]
+        # A muscle held at a bound moves with that bound (its ∂f/∂θ is the bound's, by the
+        # active-set sensitivity): its row would be 0·Δθ ≤ 0 up to rounding, so it is left out.
+        up = ~res.active_upper
+        G = [(df - dmax)[up]]
+        h = [np.maximum(st.f_max - f, 0.0)[up]]
+        self.n_upper_rows = int(up.sum())
         if self.lower:
-            G.append(dmin - df)
-            h.append(f - st.f_min)
+            lo = ~res.active_lower
+            G.append((dmin - df)[lo])
+            h.append(np.maximum(f - st.f_min, 0.0)[lo])
         return np.vstack(G), np.concatenate(h)
 
 
@@ -204,7 +212,7 @@ def criterion_hessian(ctx: StepContext) -> np.ndarray:
         mujoco.mj_comPos(m, d)
         mujoco.mj_crb(m, d)
         M = np.zeros((m.nv, m.nv))
-        mujoco.mj_fullM(m, M, d.qM)
+        mujoco.mj_fullM(m, d, M)
         W = ctx.st.G.T @ M @ ctx.st.G
         return W + 1e-6 * np.trace(W) / n * np.eye(n)
     df = ctx.dfdq
@@ -222,6 +230,58 @@ class StepResult:
     status: str
     dropped: tuple[str, ...] = ()
     qp_ms: float = 0.0
+    scale: float = 1.0  # the pelvis-task scale of the QP that was solved
+    soft_pelvis: bool = False
+
+
+def stack_qp(H, lo, hi, task_rows, con_rows, scale=1.0, drop=frozenset(), soft_pelvis=False):
+    """The step QP in daqp's form: min ½xᵀHx + fᵀx, lo ≤ x ≤ hi, bl ≤ A x ≤ bu (equalities first).
+
+    Returns (H, f, A, bu, bl, sense, n_equalities). `scale` shrinks the pelvis task, `drop` names
+    constraints left out, `soft_pelvis` turns the pelvis task into a heavily weighted objective.
+    """
+    n = H.shape[0]
+    Aeq, beq = [], []
+    Hs = H.copy()
+    f = np.zeros(n)
+    for t, J, e in task_rows:
+        pelvis = isinstance(t, PelvisPosition)
+        e = e * scale if pelvis else e
+        if soft_pelvis and pelvis:
+            w = 1e3 * max(1.0, np.trace(H) / n)
+            Hs += w * J.T @ J
+            f -= w * J.T @ e
+            continue
+        Aeq.append(J)
+        beq.append(e)
+    Ain, bin_ = [], []
+    for c, G, h in con_rows:
+        if c.name in drop or G.shape[0] == 0:
+            continue
+        if isinstance(c, MuscleBounds) and "muscle lower rows" in drop and c.lower:
+            G, h = G[: c.n_upper_rows], h[: c.n_upper_rows]
+        Ain.append(G)
+        bin_.append(h)
+    A = np.vstack(Aeq + Ain) if Aeq or Ain else np.zeros((0, n))
+    neq = sum(len(b) for b in beq)
+    bu = np.concatenate([hi] + beq + bin_)
+    bl = np.concatenate([lo] + beq + [np.full(len(b), -np.inf) for b in bin_])
+    sense = np.zeros(len(bu), dtype=np.int32)
+    sense[n:n + neq] = _EQ
+    return Hs, f, A, bu, bl, sense, neq
+
+
+def step_bounds(ctx: StepContext) -> tuple[np.ndarray, np.ndarray]:
+    """Simple bounds on Δθ: joint limits ∩ trust region (a posture already past a limit may stay)."""
+    model, cfg = ctx.model, ctx.config
+    n = model.n
+    lo = np.full(n, -cfg.max_joint_step)
+    hi = np.full(n, cfg.max_joint_step)
+    qj = ctx.q[model.nq_root:]
+    j = slice(model.n_root, None)
+    lo[j] = np.minimum(np.maximum(model.lower[j] - qj, -cfg.max_joint_step), 0.0)
+    hi[j] = np.maximum(np.minimum(model.upper[j] - qj, cfg.max_joint_step), 0.0)
+    return lo, hi
 
 
 def solve_step(ctx: StepContext, tasks: Sequence, constraints: Sequence) -> StepResult:
@@ -233,58 +293,22 @@ def solve_step(ctx: StepContext, tasks: Sequence, constraints: Sequence) -> Step
     joint limits, polygon) are never dropped: if even they cannot be met, Δθ = 0.
     """
     t0 = time.perf_counter()
-    model, cfg = ctx.model, ctx.config
-    n = model.n
+    cfg = ctx.config
+    n = ctx.model.n
     H = criterion_hessian(ctx)
-    # Simple bounds: joint limits ∩ trust region.
-    lo = np.full(n, -np.inf)
-    hi = np.full(n, np.inf)
-    qj = ctx.q[model.nq_root:]
-    lo[model.n_root:] = np.maximum(model.lower[model.n_root:] - qj, -cfg.max_joint_step)
-    hi[model.n_root:] = np.minimum(model.upper[model.n_root:] - qj, cfg.max_joint_step)
-    lo[model.n_root:] = np.minimum(lo[model.n_root:], 0.0)  # a posture already past a limit may stay
-    hi[model.n_root:] = np.maximum(hi[model.n_root:], 0.0)
-    lo[:model.n_root] = -cfg.max_joint_step
-    hi[:model.n_root] = cfg.max_joint_step
+    lo, hi = step_bounds(ctx)
 
     task_rows = [(t, *t.rows(ctx)) for t in tasks]
     con_rows = [(c, *c.rows(ctx)) for c in constraints]
-    pelvis = [i for i, (t, _, _) in enumerate(task_rows) if isinstance(t, PelvisPosition)]
 
     def attempt(scale: float, drop: set, soft_pelvis: bool):
-        Aeq, beq = [], []
-        Hs = H.copy()
-        f = np.zeros(n)
-        for i, (t, J, e) in enumerate(task_rows):
-            e = e * scale if i in pelvis else e
-            if soft_pelvis and i in pelvis:
-                w = 1e3 * max(1.0, np.trace(H) / n)
-                Hs += w * J.T @ J
-                f -= w * J.T @ e
-                continue
-            Aeq.append(J)
-            beq.append(e)
-        Ain, bin_ = [], []
-        for c, G, h in con_rows:
-            if c.name in drop or G.shape[0] == 0:
-                continue
-            if isinstance(c, MuscleBounds) and "muscle lower rows" in drop:
-                G, h = G[: len(h) // 2], h[: len(h) // 2]
-            Ain.append(G)
-            bin_.append(h)
-        A = np.vstack(Aeq + Ain) if Aeq or Ain else np.zeros((0, n))
-        neq = sum(len(b) for b in beq)
-        bu = np.concatenate([hi] + beq + bin_)
-        bl = np.concatenate([lo] + beq + [np.full(len(b), -np.inf) for b in bin_])
-        sense = np.zeros(len(bu), dtype=np.int32)
-        sense[n:n + neq] = _EQ
+        Hs, f, A, bu, bl, sense, neq = stack_qp(H, lo, hi, task_rows, con_rows, scale, drop, soft_pelvis)
         x, _, flag, _ = daqp.solve(Hs, f, A, bu, bl, sense)
         if flag != 1:
             return None
         # Accept only verified solutions: daqp has been seen to return non-optimal exits.
         r = A @ x
-        tol = 1e-6
-        if np.abs(r[:neq] - np.concatenate(beq) if neq else 0).max(initial=0) > tol * 10:
+        if neq and np.abs(r[:neq] - bu[n:n + neq]).max() > 1e-5:
             return None
         if neq < len(r) and (r[neq:] - bu[n + neq:]).max(initial=-1) > 1e-6:
             return None
@@ -309,7 +333,7 @@ def solve_step(ctx: StepContext, tasks: Sequence, constraints: Sequence) -> Step
             dropped = tuple(sorted(drop))
             if dropped and cfg.lower_rows != "off":
                 status += "; dropped " + ", ".join(dropped)
-            return StepResult(x, status, dropped, (time.perf_counter() - t0) * 1e3)
+            return StepResult(x, status, dropped, (time.perf_counter() - t0) * 1e3, scale, soft)
     return StepResult(np.zeros(n), "no feasible step", (), (time.perf_counter() - t0) * 1e3)
 
 

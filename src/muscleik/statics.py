@@ -212,14 +212,25 @@ class Statics:
             sense[:nx] = self._warm[1][:nx]
             sense[nx + ne:] = self._warm[1][nx + ne:]
         bounds_ok = np.all(lower <= upper + 1e-9) and np.all(dvec >= -1e-9)
-        x, fval, flag, info = daqp.solve(H, np.zeros(nx), np.vstack([A, C]), np.concatenate([upper, b, dvec]),
-                                         np.concatenate([lower, b, np.full(len(dvec), -np.inf)]), sense)
-        ok = flag == 1 and bounds_ok
-        if ok:
-            res = np.abs(A @ x - b).max()
-            scale = max(1.0, np.abs(b).max())
-            viol = max(0.0, (lower - x).max(), (x - upper).max(), (C @ x - dvec).max(initial=0.0))
-            ok = res <= 1e-6 * scale and viol <= 1e-6 * max(1.0, np.abs(upper[np.isfinite(upper)]).max())
+        AC = np.vstack([A, C])
+        bu = np.concatenate([upper, b, dvec])
+        bl = np.concatenate([lower, b, np.full(len(dvec), -np.inf)])
+        cold = sense.copy()
+        cold[:nx] = 0
+        cold[nx + ne:] = 0
+        ok = False
+        # Warm start first; then cold; then daqp's proximal-point iterations, which cope with the
+        # near-degenerate problems (many contact edges) where the plain dual active set stalls.
+        for attempt_sense, settings in ((sense, {}), (cold, {}), (cold, {"eps_prox": 1e-6})):
+            x, fval, flag, info = daqp.solve(H, np.zeros(nx), AC, bu, bl, attempt_sense, **settings)
+            ok = flag == 1 and bounds_ok
+            if ok:
+                res = np.abs(A @ x - b).max()
+                scale = max(1.0, np.abs(b).max())
+                viol = max(0.0, (lower - x).max(), (x - upper).max(), (C @ x - dvec).max(initial=0.0))
+                ok = res <= 1e-6 * scale and viol <= 1e-6 * max(1.0, np.abs(upper[np.isfinite(upper)]).max())
+            if ok or not bounds_ok:
+                break
         k = len(m.contacts)
         cf = np.zeros((k, 3))
         ms = (time.perf_counter() - t0) * 1e3
@@ -269,7 +280,7 @@ class Statics:
         dofs = []
         if flag2 == 1:
             s = z[nx:]
-            tol = 1e-3 * max(1.0, np.abs(b).max())
+            tol = 1e-6 * max(1.0, np.abs(b).max())
             for r, v in zip(rows, s):
                 if abs(v) > tol:
                     dofs.append((m.coord_names[r], float(v)))

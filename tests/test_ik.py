@@ -1,0 +1,161 @@
+"""IK: tasks met, constraints respected, bad targets handled, the step is the QP's optimum."""
+
+import numpy as np
+import pytest
+import quadprog
+from scipy.spatial import ConvexHull
+
+from muscleik import experiments as ex
+from muscleik.ik import IK, IKConfig, make_loop_solver, solve_step, stack_qp, step_bounds
+from muscleik.targets import Targets
+
+
+@pytest.fixture(scope="module")
+def ik(model):
+    return IK(model, IKConfig())
+
+
+def _inside_polygon(st, mask, p, tol=1e-6):
+    hull = ConvexHull(st.contact_pos[mask, :2])
+    return np.all(hull.equations[:, :2] @ p + hull.equations[:, 2] <= tol)
+
+
+@pytest.mark.parametrize("criterion", ["muscle", "min_norm", "weighted"])
+def test_solve_meets_tasks_and_respects_constraints(model, criterion):
+    ik = IK(model, IKConfig(criterion=criterion))
+    target = ik.pelvis0 + np.array([0.0, 0.0, -0.04])
+    r = ik.solve(target)
+    assert np.isfinite(r.q).all()
+    assert r.pelvis_error < 1e-3, r.status
+    assert r.toe_drift < 1e-4
+    st = r.state
+    assert st.contact_pos[:, 2].min() > -1e-5  # nothing below the floor
+    mask = ik.statics.contact_mask(st)
+    assert _inside_polygon(st, mask, st.com[:2])
+    qj = r.q[model.nq_root:]
+    assert np.all(qj >= model.lower[model.n_root:] - 1e-9) and np.all(qj <= model.upper[model.n_root:] + 1e-9)
+    if criterion == "muscle":
+        assert r.statics.feasible
+
+
+def _qp_oracle(ik, criterion):
+    """Build one step's QP and solve it with quadprog (a second, primal active-set solver)."""
+    ik.reset()
+    ctx = ik.context(ik.q)
+    if criterion != ik.config.criterion:
+        from dataclasses import replace
+
+        ctx = replace(ctx, config=replace(ik.config, criterion=criterion))
+    target = ik.pelvis0 + np.array([0.0, 0.0, -0.01])
+    tasks = ik.tasks_for(target)
+    cons = ik.constraints() if criterion == "muscle" else ik.constraints()[:2]
+    step = solve_step(ctx, tasks, cons)
+    from muscleik.ik import criterion_hessian
+
+    H = criterion_hessian(ctx)
+    lo, hi = step_bounds(ctx)
+    con_rows = []
+    heel = np.array([c.kind == "heel" for c in ik.model.contacts])
+    for c in cons:
+        G, h = c.rows(ctx)
+        if c.name == "floor":
+            # quadprog cannot take constraints linearly dependent on the equalities: the floor rows
+            # of the toes points repeat the toes-fixed task, so keep only the heel rows here.
+            G, h = G[heel], h[heel]
+        con_rows.append((c, G, h))
+    Hs, f, A, bu, bl, sense, neq = stack_qp(H, lo, hi, [(t, *t.rows(ctx)) for t in tasks], con_rows,
+                                            step.scale, set(step.dropped), step.soft_pelvis)
+    n = H.shape[0]
+    ineq = A[neq:]
+    C = np.hstack([A[:neq].T, -ineq.T, np.eye(n), -np.eye(n)])
+    b = np.concatenate([bu[n:n + neq], -bu[n + neq:] - 1e-9, lo - 1e-9, -hi - 1e-9])
+    x = quadprog.solve_qp(Hs, -f, C, b, meq=neq)[0]
+    return step, x, H
+
+
+@pytest.mark.parametrize("criterion", ["muscle", "min_norm"])
+def test_step_is_the_qp_optimum_per_a_second_solver(model, criterion):
+    ik = IK(model, IKConfig(criterion="muscle"))
+    step, x, H = _qp_oracle(ik, criterion)
+    assert not step.soft_pelvis
+    # Compare the objective values and the minimisers (the QP is strictly convex).
+    assert step.dtheta @ H @ step.dtheta == pytest.approx(x @ H @ x, rel=1e-5, abs=1e-12)
+    np.testing.assert_allclose(step.dtheta, x, atol=1e-6)
+
+
+def test_min_norm_without_active_inequalities_is_the_pseudo_inverse(model):
+    ik = IK(model, IKConfig(criterion="min_norm"))
+    ctx = ik.context(ik.q)
+    target = ik.pelvis0 + np.array([0.0, 0.0, -0.005])
+    tasks = ik.tasks_for(target)
+    step = solve_step(ctx, tasks, [])
+    J = np.vstack([t.rows(ctx)[0] for t in tasks])
+    e = np.concatenate([t.rows(ctx)[1] for t in tasks])
+    np.testing.assert_allclose(step.dtheta, np.linalg.pinv(J) @ e, atol=1e-9)
+
+
+def test_unreachable_target_returns_best_feasible_posture(model):
+    ik = IK(model, IKConfig(criterion="min_norm"))
+    r = ik.solve(ik.pelvis0 + np.array([0.0, 0.0, -1.5]), max_iter=80)
+    assert "not met" in r.status
+    assert np.isfinite(r.q).all()
+    qj = r.q[model.nq_root:]
+    assert np.all(qj >= model.lower[model.n_root:] - 1e-9) and np.all(qj <= model.upper[model.n_root:] + 1e-9)
+    assert r.toe_drift < 2e-3
+    assert r.state.contact_pos[:, 2].min() > -1e-4
+
+
+@pytest.mark.parametrize("bad", [np.array([np.nan] * 3), np.array([0.0, np.inf, 0.0]), np.array([1.0, 2.0])])
+def test_nan_or_inf_target_is_refused_without_moving(model, bad):
+    ik = IK(model, IKConfig(criterion="min_norm"))
+    q0 = ik.q.copy()
+    r = ik.solve(bad if bad.shape == (3,) else bad)
+    assert "invalid target" in r.status
+    np.testing.assert_array_equal(r.q, q0)
+
+
+def test_track_warm_start_equals_cold_solves(model):
+    cfg = IKConfig()
+    ik = IK(model, cfg)
+    targets = [ik.pelvis0 + np.array([0, 0, -0.01 * k]) for k in (1, 2, 3)]
+    warm = ik.track(targets)
+    # Cold: a fresh solver (no warm-start data) from the previous frame's posture, every frame.
+    prev = ik.q0
+    for k, t in enumerate(targets):
+        cold_ik = IK(model, cfg, q0=ik.q0)
+        cold_ik.reset(prev)
+        cold_ik.toes = ik.toes
+        cold = cold_ik.solve(t)
+        np.testing.assert_allclose(cold.q, warm[k].q, atol=1e-7)
+        prev = cold.q
+
+
+def test_short_squat_invariants(model):
+    run = ex.run_experiment("squat", depth=0.05, step=0.01, config=IKConfig(), model=model)
+    s = ex.summary(run)
+    assert s["frames"] == 6
+    assert s["toe_drift_m"] <= 0.002
+    assert s["com_in_polygon_all_frames"]
+    assert s["max_bound_violation"] <= 0.01
+    assert s["pelvis_error_m"] <= 0.002
+    assert all(np.isfinite(f.q).all() for f in run.frames)
+    for key in ("heel_rise_m", "heel_lift_pelvis_drop_m", "heel_lift_ankle_deg", "ankle_limit_deg", "com_ap_m",
+                "toe_drift_m", "pelvis_error_m", "max_bound_violation", "frames", "criterion", "load_kg",
+                "ik_step_ms_median"):
+        assert key in s
+
+
+def test_loop_solver_protocol(model):
+    solver = make_loop_solver("min_norm", model=model)
+    start = solver.reset()
+    assert set(start.joints) == set(model.joint_names)
+    r = solver.step(Targets(pelvis_offset=np.array([0.0, 0.0, -0.003])))
+    assert r.status == "ok" and all(np.isfinite(list(r.joints.values())))
+    assert r.joints["knee_angle_r"] > start.joints["knee_angle_r"]
+    bad = solver.step(Targets(pelvis_offset=np.array([np.inf, 0, 0])))
+    assert "invalid" in bad.status and bad.joints == r.joints
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ValueError, match="criterion"):
+        IKConfig(criterion="magic")
