@@ -74,9 +74,12 @@ class Recorder:
         self._f.flush()
         self._n = 0
         self.flush_every = max(1, int(flush_every))
+        self._row_fmt: str | None = None
 
     def write(self, first: list[str], values: np.ndarray) -> None:
-        self._f.write(",".join(first) + "," + ",".join(map(_fmt, values)) + "\n")
+        if self._row_fmt is None:  # one %-format for the whole row: ~5x faster than per value
+            self._row_fmt = ",".join(["%.6g"] * len(values)) + "\n"
+        self._f.write(",".join(first) + "," + self._row_fmt % tuple(values.tolist()))
         self._n += 1
         if self._n % self.flush_every == 0:
             self._f.flush()
@@ -85,10 +88,6 @@ class Recorder:
         if not self._f.closed:
             self._f.flush()
             self._f.close()
-
-
-def _fmt(x: float) -> str:
-    return f"{x:.6g}"
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
@@ -247,6 +246,8 @@ class ControlLoop:
         last_fresh: float | None = None
         track_t0: float | None = None
         row = np.empty(3 + 8 * n)
+        state_ids: tuple[int, ...] | None = None
+        idx = None
         modes = stats["modes"]
         loop_t0 = time.perf_counter()
         next_t = loop_t0
@@ -310,7 +311,9 @@ class ControlLoop:
                 self._stop_reason = "fault"
                 self._fault(t0, e.kind, e.message, e.actuator_id)
                 break
-            idx = [state.ids.index(i) for i in rig.ids]
+            if state.ids != state_ids:
+                state_ids = state.ids
+                idx = np.array([state.ids.index(i) for i in rig.ids])
             act_pos = np.asarray(state.position, float)[idx]
             q = rig.from_actuators(act_pos)
             if not starting:
@@ -332,7 +335,7 @@ class ControlLoop:
                 block = np.stack([ik, out.command, cmd_act, q, act_pos, vel,
                                   np.asarray(state.effort, float)[idx], np.asarray(state.error, float)[idx]], axis=1)
                 row[3:] = block.reshape(-1)
-                recorder.write([_fmt(now - loop_t0), out.mode], row)
+                recorder.write([f"{now - loop_t0:.6f}", out.mode], row)
             stats["ticks"] += 1
             # ------------------------------------------------ timing
             done = time.perf_counter()

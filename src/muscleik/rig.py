@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -46,6 +47,12 @@ HUMAN_JOINTS: dict[str, tuple[float, float]] = {
 
 class ConfigError(ValueError):
     """An invalid rig, calibration or trajectory file: message is ``FILE: KEY.PATH: what``."""
+
+
+def _frozen(values) -> np.ndarray:
+    a = np.array(values, dtype=float)
+    a.setflags(write=False)  # shared cached arrays: nobody may change them in place
+    return a
 
 
 # --------------------------------------------------------------------------- values
@@ -106,27 +113,29 @@ class RigConfig:
     calibration_path: Path | None = None
 
     # ----------------------------------------------------------------- lookups
-    @property
+    # (cached: the loop asks for these every tick; a frozen instance never changes, and
+    # `dataclasses.replace` builds a new one with an empty cache)
+    @cached_property
     def ids(self) -> tuple[int, ...]:
         return tuple(j.actuator_id for j in self.joints)
 
-    @property
+    @cached_property
     def human_joints(self) -> tuple[str, ...]:
         return tuple(j.human_joint for j in self.joints)
 
-    @property
+    @cached_property
     def lower(self) -> np.ndarray:
         """Joint-side lower limits (rad), ordered as `joints`."""
-        return np.array([j.min_rad for j in self.joints])
+        return _frozen([j.min_rad for j in self.joints])
 
-    @property
+    @cached_property
     def upper(self) -> np.ndarray:
-        return np.array([j.max_rad for j in self.joints])
+        return _frozen([j.max_rad for j in self.joints])
 
-    @property
+    @cached_property
     def max_velocity(self) -> np.ndarray:
         """Joint-side velocity limits (rad/s), ordered as `joints`."""
-        return np.array([j.max_velocity for j in self.joints])
+        return _frozen([j.max_velocity for j in self.joints])
 
     def parking_vector(self) -> np.ndarray:
         """Parking posture as joint angles ordered as `joints` (rad), inside the limits."""
@@ -169,13 +178,13 @@ class RigConfig:
     def actuator_velocities_to_joint(self, v: np.ndarray) -> np.ndarray:
         return np.asarray(v, float) / self._scale
 
-    @property
+    @cached_property
     def _offset(self) -> np.ndarray:
-        return np.array([j.zero_offset for j in self.joints])
+        return _frozen([j.zero_offset for j in self.joints])
 
-    @property
+    @cached_property
     def _scale(self) -> np.ndarray:
-        return np.array([j.direction * j.gear_ratio for j in self.joints], float)
+        return _frozen([j.direction * j.gear_ratio for j in self.joints])
 
     def actuator_specs(self) -> list[ActuatorSpec]:
         """One `ActuatorSpec` per joint with actuator-side limits (rad, rad/s), in joint order."""
