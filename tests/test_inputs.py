@@ -285,3 +285,22 @@ def test_register_input_and_unknown_prefix():
     assert made == ["clip7"]
     with pytest.raises(ValueError, match="unknown input 'nope:x'"):
         open_input("nope:x")
+
+
+def test_gamepad_mapping_file(tmp_path):
+    from muscleik.inputs import load_gamepad_mapping
+
+    p = tmp_path / "pad.yaml"
+    p.write_text("device: /dev/input/event7\naxes: {ABS_RX: [y, 1], ABS_Y: [z, -1]}\ndead_zone: 0.2\n"
+                 "speed_mps: 0.03\nbounds: {z: [-0.2, 0.0]}\nestop_button: BTN_MODE\n")
+    device, m = load_gamepad_mapping(p)
+    assert device == "/dev/input/event7"
+    assert m.axes == {"ABS_RX": ("y", 1.0), "ABS_Y": ("z", -1.0)}
+    assert (m.dead_zone, m.speed_mps, m.estop_button) == (0.2, 0.03, "BTN_MODE")
+    assert m.bounds == {"z": (-0.2, 0.0)}
+    p.write_text("axes: {ABS_X: [q, 1]}\n")
+    with pytest.raises(ConfigError, match=rf"^{p}: .*expected x, y or z"):
+        load_gamepad_mapping(p)
+    p.write_text("bounds: {z: [0.1, -0.1]}\n")
+    with pytest.raises(ConfigError, match=rf"^{p}: bounds.z: min > max"):
+        load_gamepad_mapping(p)

@@ -6,7 +6,8 @@ finite source has nothing more to give; an optional `restart()` is called by the
 rig is ready to follow (scripted sources start their clock there). Sources are opened from a spec string:
 
 - ``trajectory:NAME`` — shipped trajectory (``configs/trajectories/NAME.yaml``) or a YAML path;
-- ``gamepad`` or ``gamepad:/dev/input/eventN`` — Linux evdev gamepad (optional extra `gamepad`);
+- ``gamepad``, ``gamepad:/dev/input/eventN`` or ``gamepad:MAPPING.yaml`` — Linux evdev gamepad
+  (optional extra `gamepad`), mapping file see `load_gamepad_mapping`;
 - ``udp`` or ``udp:PORT`` — JSON targets on 127.0.0.1 (default port 9870).
 
 Other modules add prefixes with `register_input(prefix, factory)` (e.g. motion-capture
@@ -355,8 +356,47 @@ class GamepadSource:
             pass
 
 
+_MAPPING_KEYS = {"device", "axes", "dead_zone", "speed_mps", "bounds", "enable_button", "estop_button", "axis_range"}
+
+
+def load_gamepad_mapping(path: str | Path) -> tuple[str | None, GamepadMapping]:
+    """A gamepad mapping from YAML: optional `device` (/dev/input/eventN) and the fields of
+    `GamepadMapping` (axes as NAME: [x|y|z, sign], bounds as axis: [min, max] m)."""
+    c = _Checker(str(path))
+    d = c.mapping(_read_yaml(Path(path), str(path)), "")
+    c.unknown(d, _MAPPING_KEYS, "")
+    kw: dict[str, Any] = {}
+    if "axes" in d:
+        axes = {}
+        for name, v in c.mapping(d["axes"], "axes").items():
+            if not isinstance(v, list) or len(v) != 2:
+                raise c.fail(f"axes.{name}", f"expected [x|y|z, sign], got {v!r}")
+            axes[str(name)] = (v[0], c.number(v[1], f"axes.{name}[1]"))
+        kw["axes"] = axes
+    if "bounds" in d:
+        kw["bounds"] = {a: c.pair(v, f"bounds.{a}") for a, v in c.mapping(d["bounds"], "bounds").items()}
+    for k in ("dead_zone", "speed_mps"):
+        if k in d:
+            kw[k] = c.number(d[k], k)
+    for k in ("enable_button", "estop_button"):
+        if k in d:
+            kw[k] = d[k]
+    if "axis_range" in d:
+        lo, hi = c.pair(d["axis_range"], "axis_range")
+        kw["axis_range"] = (int(lo), int(hi))
+    try:
+        mapping = GamepadMapping(**kw)
+    except ValueError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    device = d.get("device")
+    return (None if device is None else c.string(device, "device")), mapping
+
+
 def _open_gamepad(arg: str, mapping: GamepadMapping | None = None, **_) -> GamepadSource:
-    return GamepadSource(arg or None, mapping or GamepadMapping())
+    device = arg or None
+    if arg.endswith((".yaml", ".yml")):  # gamepad:my_mapping.yaml
+        device, mapping = load_gamepad_mapping(arg)
+    return GamepadSource(device, mapping or GamepadMapping())
 
 
 # =========================================================================== UDP
