@@ -297,7 +297,7 @@ def test_gamepad_mapping_file(tmp_path):
     assert device == "/dev/input/event7"
     assert m.axes == {"ABS_RX": ("y", 1.0), "ABS_Y": ("z", -1.0)}
     assert (m.dead_zone, m.speed_mps, m.estop_button) == (0.2, 0.03, "BTN_MODE")
-    assert m.bounds == {"z": (-0.2, 0.0)}
+    assert m.bounds["z"] == (-0.2, 0.0) and m.bounds["x"] == GamepadMapping().bounds["x"]
     p.write_text("axes: {ABS_X: [q, 1]}\n")
     with pytest.raises(ConfigError, match=rf"^{p}: .*expected x, y or z"):
         load_gamepad_mapping(p)

@@ -374,7 +374,11 @@ def load_gamepad_mapping(path: str | Path) -> tuple[str | None, GamepadMapping]:
             axes[str(name)] = (v[0], c.number(v[1], f"axes.{name}[1]"))
         kw["axes"] = axes
     if "bounds" in d:
-        kw["bounds"] = {a: c.pair(v, f"bounds.{a}") for a, v in c.mapping(d["bounds"], "bounds").items()}
+        given = {a: c.pair(v, f"bounds.{a}") for a, v in c.mapping(d["bounds"], "bounds").items()}
+        bad = sorted(set(given) - {"x", "y", "z"})
+        if bad:
+            raise c.fail(f"bounds.{bad[0]}", "expected x, y or z")
+        kw["bounds"] = {**GamepadMapping().bounds, **given}  # axes not given keep the default box
     for k in ("dead_zone", "speed_mps"):
         if k in d:
             kw[k] = c.number(d[k], k)
