@@ -149,7 +149,7 @@ class ControlLoop:
         tick_ms: list[float] = []
         ik_ms: list[float] = []
         stats: dict[str, Any] = {"ticks": 0, "overruns": 0, "modes": {}, "rejected_postures": 0,
-                                 "solver_errors": 0, "max_tracking_error_rad": 0.0}
+                                 "solver_errors": 0, "ik_status": {}, "max_tracking_error_rad": 0.0}
         recorder: Recorder | None = None
         opened = False
         torque_off = False
@@ -249,6 +249,7 @@ class ControlLoop:
         state_ids: tuple[int, ...] | None = None
         idx = None
         modes = stats["modes"]
+        ik_status = stats["ik_status"]
         loop_t0 = time.perf_counter()
         next_t = loop_t0
         startup_deadline = loop_t0 + opts.startup_timeout_s
@@ -290,6 +291,8 @@ class ControlLoop:
                     try:
                         res = self.solver.step(targets)
                         desired = rig.joint_vector(res.joints, default=self.safety.last_command)
+                        if res.status != "ok":  # e.g. "pelvis unreachable": the posture is still usable
+                            ik_status[res.status] = ik_status.get(res.status, 0) + 1
                     except Exception:  # a failing solver step is a rejected posture: hold, then park
                         stats["solver_errors"] += 1
                         desired = None
