@@ -159,3 +159,27 @@ def test_loop_solver_protocol(model):
 def test_bad_config_is_refused():
     with pytest.raises(ValueError, match="criterion"):
         IKConfig(criterion="magic")
+
+
+def test_goal_with_pelvis_pose_and_segment_targets_is_met(model, stand):
+    from muscleik.ik import Goal
+
+    # Targets from a known, statically possible posture (forward kinematics of an IK result).
+    ref = IK(model, IKConfig(criterion="weighted"))
+    q_true = ref.solve(ref.pelvis0 + np.array([0.01, 0.0, -0.03])).q
+    st = model.evaluate(q_true, bodies=("pelvis", "toes_r", "toes_l", "calcn_r"))
+    feet = {s: (st.body_pos[f"toes_{s}"], st.body_mat[f"toes_{s}"]) for s in ("r", "l")}
+    # Pelvis pose + both toes poses: 18 of the 20 coordinates; the heels' freedom is left.
+    ik = IK(model, IKConfig(criterion="min_norm"))
+    r = ik.solve(Goal(st.body_pos["pelvis"], st.body_mat["pelvis"], feet), max_iter=80)
+    assert r.pelvis_error < 1e-3 and r.toe_drift < 1e-3, r.status
+    got = model.evaluate(r.q, bodies=("pelvis",))
+    np.testing.assert_allclose(got.body_mat["pelvis"], st.body_mat["pelvis"], atol=1e-3)
+    # Pelvis position + toes + the right heel segment's position.
+    ik.reset()
+    r = ik.solve(Goal(st.body_pos["pelvis"], None, feet, {"calcn_r": (st.body_pos["calcn_r"], None)}), max_iter=80)
+    assert r.pelvis_error < 1e-3 and r.toe_drift < 1e-3, r.status
+    got = model.evaluate(r.q, bodies=("calcn_r",))
+    assert np.linalg.norm(got.body_pos["calcn_r"] - st.body_pos["calcn_r"]) < 1e-3
+    with pytest.raises(Exception, match="unknown segment"):
+        ik.solve(Goal(st.body_pos["pelvis"], segments={"wing": (np.zeros(3), None)}))

@@ -120,7 +120,10 @@ class BodyOrientation:
     name: str = "orientation"
 
     def rows(self, ctx: StepContext):
-        return ctx.st.J_body[self.body][3:], _rot_error(self.target, ctx.st.body_mat[self.body])
+        e = _rot_error(self.target, ctx.st.body_mat[self.body])
+        if np.linalg.norm(e) > ctx.config.max_joint_step:
+            e = e * (ctx.config.max_joint_step / np.linalg.norm(e))
+        return ctx.st.J_body[self.body][3:], e
 
     def error(self, st: State) -> float:
         return float(np.linalg.norm(_rot_error(self.target, st.body_mat[self.body])))
@@ -137,8 +140,41 @@ class BodyFixed:
 
     def rows(self, ctx: StepContext):
         st = ctx.st
-        e = np.concatenate([self.pos - st.body_pos[self.body], _rot_error(self.mat, st.body_mat[self.body])])
-        return st.J_body[self.body], e
+        ep = self.pos - st.body_pos[self.body]
+        er = _rot_error(self.mat, st.body_mat[self.body])
+        step = ctx.config.max_pelvis_step
+        if np.linalg.norm(ep) > step:  # a moving foot target is approached in trust-region steps
+            ep = ep * (step / np.linalg.norm(ep))
+        if np.linalg.norm(er) > ctx.config.max_joint_step:
+            er = er * (ctx.config.max_joint_step / np.linalg.norm(er))
+        return st.J_body[self.body], np.concatenate([ep, er])
+
+    def error(self, st: State) -> float:
+        return float(np.linalg.norm(self.pos - st.body_pos[self.body]))
+
+    def rotation_error(self, st: State) -> float:
+        return float(np.linalg.norm(_rot_error(self.mat, st.body_mat[self.body])))
+
+
+@dataclass
+class SegmentPosition:
+    """A segment's origin moved toward a target position (orientation free).
+
+    Soft: a weighted least-squares term, not an equality, because such targets (e.g. a heel
+    marker in retargeting) are often redundant with the hard ones and must not make the step
+    infeasible.
+    """
+
+    body: str
+    pos: np.ndarray
+    name: str = "segment position"
+    soft: bool = True
+
+    def rows(self, ctx: StepContext):
+        e = self.pos - ctx.st.body_pos[self.body]
+        if np.linalg.norm(e) > ctx.config.max_pelvis_step:
+            e = e * (ctx.config.max_pelvis_step / np.linalg.norm(e))
+        return ctx.st.J_body[self.body][:3], e
 
     def error(self, st: State) -> float:
         return float(np.linalg.norm(self.pos - st.body_pos[self.body]))
@@ -247,7 +283,7 @@ def stack_qp(H, lo, hi, task_rows, con_rows, scale=1.0, drop=frozenset(), soft_p
     for t, J, e in task_rows:
         pelvis = isinstance(t, PelvisPosition)
         e = e * scale if pelvis else e
-        if soft_pelvis and pelvis:
+        if getattr(t, "soft", False) or (soft_pelvis and pelvis):
             w = 1e3 * max(1.0, np.trace(H) / n)
             Hs += w * J.T @ J
             f -= w * J.T @ e
@@ -352,6 +388,26 @@ class IKState:
     step_ms: list = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class Goal:
+    """Targets of one IK solve (world frame, m): the pelvis position (NaN = free axis), optionally
+    the pelvis orientation (3×3) and per-side toes poses {"r"|"l": (pos (3,), mat (3,3))};
+    sides not given keep their toes where they were at `reset`."""
+
+    pelvis: np.ndarray
+    pelvis_mat: np.ndarray | None = None
+    feet: dict | None = None
+    segments: dict | None = None  # extra pose targets: body name -> (pos (3,), mat (3,3) or None)
+
+    def is_valid(self) -> bool:
+        p = np.asarray(self.pelvis, float)
+        arrays = [] if self.pelvis_mat is None else [np.asarray(self.pelvis_mat, float)]
+        for pos, mat in list((self.feet or {}).values()) + list((self.segments or {}).values()):
+            arrays += [np.asarray(pos, float)] + ([] if mat is None else [np.asarray(mat, float)])
+        return (p.shape == (3,) and not np.isinf(p).any() and not np.isnan(p).all()
+                and all(np.isfinite(a).all() for a in arrays))
+
+
 class IK:
     """Iterates `solve_step` on a model; warm-starts from its last posture (for `track`)."""
 
@@ -370,19 +426,37 @@ class IK:
         self.pelvis0 = st.body_pos["pelvis"].copy()
         self.pelvis_mat0 = st.body_mat["pelvis"].copy()
 
-    @staticmethod
-    def _bodies():
-        return ("pelvis", "toes_r", "toes_l")
+    def _bodies(self):
+        return self._extra_bodies + ("pelvis", "toes_r", "toes_l")
 
-    def tasks_for(self, pelvis_target: np.ndarray) -> list:
+    _extra_bodies: tuple = ()
+
+    def _use_goal_bodies(self, goal) -> None:
+        if isinstance(goal, Goal) and goal.segments:
+            extra = tuple(b for b in goal.segments if b not in ("pelvis", "toes_r", "toes_l"))
+            for b in extra:
+                self.model.resolve_segment(b)  # unknown names: a clear ModelError
+            self._extra_bodies = extra
+
+    def tasks_for(self, goal) -> list:
+        """Task objects for a `Goal` (or a bare pelvis position)."""
+        goal = goal if isinstance(goal, Goal) else Goal(np.asarray(goal, float))
         cfg = self.config
         axes = (2,) if cfg.pelvis == "height" else (0, 1, 2)
-        tasks = [PelvisPosition(np.asarray(pelvis_target, float), axes)]
-        if cfg.pelvis_orientation == "fixed":
+        tasks = [PelvisPosition(np.asarray(goal.pelvis, float), axes)]
+        if goal.pelvis_mat is not None:
+            tasks.append(BodyOrientation("pelvis", np.asarray(goal.pelvis_mat, float), "pelvis orientation"))
+        elif cfg.pelvis_orientation == "fixed":
             tasks.append(BodyOrientation("pelvis", self.pelvis_mat0, "pelvis orientation"))
+        feet = goal.feet or {}
         for s in SIDES:
-            p, R = self.toes[s]
-            tasks.append(BodyFixed(f"toes_{s}", p, R, f"toes_{s} fixed"))
+            p, R = feet.get(s, self.toes[s])
+            tasks.append(BodyFixed(f"toes_{s}", np.asarray(p, float), np.asarray(R, float), f"toes_{s} fixed"))
+        for body, (p, R) in (goal.segments or {}).items():
+            if R is None:
+                tasks.append(SegmentPosition(body, np.asarray(p, float), f"{body} position"))
+            else:
+                tasks.append(BodyFixed(body, np.asarray(p, float), np.asarray(R, float), f"{body} pose"))
         return tasks
 
     def constraints(self) -> list:
@@ -402,8 +476,8 @@ class IK:
                 dfdq = self.statics.sensitivity(q, res, st)
         return StepContext(m, self.config, q, st, mask, res, dfdq)
 
-    def step(self, pelvis_target: np.ndarray) -> tuple[np.ndarray, StepResult, StepContext]:
-        """One IK step from the current posture toward the pelvis target (world, m)."""
+    def step(self, pelvis_target) -> tuple[np.ndarray, StepResult, StepContext]:
+        """One IK step from the current posture toward a `Goal` or pelvis target (world, m)."""
         ctx = self.context(self.q)
         if self.config.criterion == "muscle" and ctx.dfdq is None:
             # Infeasible statics: no gradient of the muscle forces; fall back to the minimum-norm
@@ -416,16 +490,22 @@ class IK:
         q = self.model.integrate(self.q, sr.dtheta)
         return q, sr, ctx
 
-    def solve(self, pelvis_target: np.ndarray, max_iter: int = 40, tol: float = 2e-4) -> IKState:
-        """Iterate steps until the pelvis reaches the target (or no progress). Never returns NaN."""
-        target = np.asarray(pelvis_target, float)
-        if target.shape != (3,) or np.isinf(target).any() or np.isnan(target).all():
+    def solve(self, pelvis_target, max_iter: int = 40, tol: float = 2e-4) -> IKState:
+        """Iterate steps until the targets are reached (or no progress). Never returns NaN.
+
+        `pelvis_target`: a `Goal`, or the pelvis position (3,) with the toes kept in place.
+        """
+        target = pelvis_target if isinstance(pelvis_target, Goal) else Goal(np.asarray(pelvis_target, float))
+        if not target.is_valid():
             st = self.model.evaluate(self.q, bodies=self._bodies())
             return IKState(self.q.copy(), "invalid target (NaN/inf)", 0, float("nan"), self._drift(st), None, st)
+        self._use_goal_bodies(target)
         times = []
         status = "ok"
         it = 0
-        task = self.tasks_for(target)[0]
+        all_tasks = self.tasks_for(target)
+        task = all_tasks[0]
+        feet_tasks = [t for t in all_tasks if isinstance(t, (BodyFixed, SegmentPosition))]
         for it in range(1, max_iter + 1):
             t0 = time.perf_counter()
             q, sr, ctx = self.step(target)
@@ -435,7 +515,8 @@ class IK:
             status = sr.status
             if sr.status == "no feasible step":
                 break
-            err = task.error(self.model.evaluate(self.q, bodies=self._bodies()))
+            st_it = self.model.evaluate(self.q, bodies=self._bodies())
+            err = max([task.error(st_it)] + [t.error(st_it) for t in feet_tasks])
             if err < tol and moved < 1e-3:
                 break
             if moved < 1e-7:
@@ -445,13 +526,14 @@ class IK:
         perr = task.error(st)
         if perr > 1e-3 and "not met" not in status:
             status = f"pelvis task not met ({perr * 1000:.1f} mm short)"
-        return IKState(self.q.copy(), status, it, perr, self._drift(st), res, st, times)
+        drift = max(t.error(st) for t in feet_tasks)
+        return IKState(self.q.copy(), status, it, perr, drift, res, st, times)
 
     def _drift(self, st: State) -> float:
         return max(float(np.linalg.norm(st.body_pos[f"toes_{s}"] - self.toes[s][0])) for s in SIDES)
 
-    def track(self, targets: Iterable[np.ndarray], progress=None) -> list[IKState]:
-        """Follow a sequence of pelvis targets, warm-starting each frame from the previous one."""
+    def track(self, targets: Iterable, progress=None) -> list[IKState]:
+        """Follow a sequence of `Goal`s (or pelvis targets), warm-starting each frame from the last."""
         out = []
         for k, t in enumerate(targets):
             out.append(self.solve(t))
