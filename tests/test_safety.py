@@ -148,3 +148,11 @@ def test_reset_rejects_nan_and_reports_outside():
     p[3] = LIMITS.upper[3] + 0.5
     assert f.outside_limits(p, 0.05) == [3]
     assert f.outside_limits(LIMITS.parking, 0.05) == []
+
+
+def test_reset_does_not_rearm_estop():
+    f = SafetyFilter(LIMITS, DT)
+    f.reset(LIMITS.parking.copy())
+    f.trigger_estop()  # e.g. SIGINT during start-up, before the loop's reset
+    f.reset(LIMITS.parking.copy())
+    assert f.step(LIMITS.parking, 0.0).command is None

@@ -156,6 +156,7 @@ class ControlLoop:
         unreachable: list[int] = []
         elapsed = 0.0
         try:
+            start = self.solver.reset()  # before torque on: loading the model may take a while
             self.bus.open()
             opened = True
             # installed after open() so that they sit above any handler the driver installs
@@ -166,13 +167,16 @@ class ControlLoop:
             present = self._startup()
             if opts.record:
                 recorder = Recorder(Path(opts.record), self._columns(), opts.flush_every)
-            elapsed = self._ticks(present, t0, stats, tick_ms, ik_ms, recorder)
+            elapsed = self._ticks(start, present, t0, stats, tick_ms, ik_ms, recorder)
         except StartupError as e:
             self._stop_reason = "startup refused"
             self._fault(t0, "startup", str(e), e.actuator_id)
         except BusError as e:
             self._stop_reason = "fault"
             self._fault(t0, e.kind, e.message, e.actuator_id)
+        except OSError as e:  # the port or interface could not be opened or went away
+            self._stop_reason = "fault"
+            self._fault(t0, "io", str(e), None)
         finally:
             for s, h in installed.items():
                 signal.signal(s, h)
@@ -234,12 +238,11 @@ class ControlLoop:
                      f"{j.name}.act_pos", f"{j.name}.vel", f"{j.name}.effort", f"{j.name}.error"]
         return cols
 
-    def _ticks(self, present, t0, stats, tick_ms, ik_ms, recorder) -> float:
+    def _ticks(self, start, present, t0, stats, tick_ms, ik_ms, recorder) -> float:
         opts = self.options
         rig = self.rig
         n = len(rig.joints)
         period = self.period
-        start = self.solver.reset()
         desired0 = rig.joint_vector(start.joints, default=present)
         starting = True
         last_targets: Targets | None = None

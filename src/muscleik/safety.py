@@ -119,9 +119,8 @@ class SafetyFilter:
             raise ValueError("present position must be finite, one value per joint")
         self._last = np.clip(present, self.limits.lower, self.limits.upper)
         self._starting = True
-        self._estop = False
-        self._invalid_for = 0.0
-        self.mode = "startup"
+        self._invalid_for = 0.0  # an e-stop stays latched: a reset never re-arms the filter
+        self.mode = "estop" if self._estop else "startup"
         return self._last.copy()
 
     def outside_limits(self, present: np.ndarray, tol: float) -> list[int]:
