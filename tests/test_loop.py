@@ -471,3 +471,35 @@ def test_cli_calibrate_sim_writes_file(tmp_path, capsys):
     doc = yaml.safe_load(out.read_text())
     assert set(doc["joints"]) == {j.name for j in DXL.joints}
     assert all("zero_offset" in e and len(e["range_of_motion"]) == 2 for e in doc["joints"].values())
+
+
+def test_udp_input_through_loop_then_watchdog():
+    import socket
+    import threading
+
+    from muscleik.inputs import UdpSource
+
+    src = UdpSource(port=0)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def sender():
+        for k in range(40):  # 0.8 s at 50 Hz, one bad datagram in ten, then silence
+            msg = b"{bad" if k % 10 == 5 else json.dumps({"pelvis": [0, 0, -0.05], "seq": k}).encode()
+            tx.sendto(msg, src.address)
+            time.sleep(0.02)
+
+    th = threading.Thread(target=sender)
+    bus = FakeBus(DXL.actuator_specs())
+    loop = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), src,
+                       LoopOptions(rate_hz=200, duration_s=3.0, hold_after_s=0.1, park_after_s=0.6, startup_speed=1.0))
+    th.start()
+    stats = loop.run()
+    th.join()
+    tx.close()
+    assert src.bad_messages == 4
+    m = stats["modes"]
+    assert m["track"] > 50 and m["hold"] > 0.3 * 200 and m["park"] > 0
+    k = DXL.human_joints.index("knee_angle_r")
+    w = np.array(bus.writes)
+    assert w[:, k].max() == pytest.approx(0.2 + 0.2, abs=0.01)  # followed the UDP target
+    assert w[-1] == pytest.approx(DXL.to_actuators(DXL.parking_vector()), abs=1e-6)  # then parked

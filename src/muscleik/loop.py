@@ -205,6 +205,7 @@ class ControlLoop:
             "ik_ms": {k: v for k, v in _percentiles(ik_ms).items() if k != "max"},
             "faults": self.faults,
             "torque_off_at_exit": torque_off,
+            "bus_opened": opened,
             "unreachable_at_exit": unreachable,
             "stop_reason": self._stop_reason or "unknown",
             "record": str(opts.record) if opts.record else None,

@@ -50,6 +50,14 @@ def open_bus(rig: RigConfig, sim: bool, faults: list[str] = ()) -> Iterator:
 
 
 # --------------------------------------------------------------------------- run
+def _torque_text(stats: dict) -> str:
+    if stats["torque_off_at_exit"]:
+        return "yes"
+    if not stats.get("bus_opened", True):
+        return "not confirmed (the bus never opened, torque was never enabled)"
+    return f"NOT CONFIRMED for actuators {stats['unreachable_at_exit']}"
+
+
 def _summary_table(stats: dict) -> str:
     t, ik = stats["tick_ms"], stats["ik_ms"]
     lines = [
@@ -60,7 +68,7 @@ def _summary_table(stats: dict) -> str:
         f"IK step               median {ik['median']:.3f} ms, p99 {ik['p99']:.3f} ms",
         f"max tracking error    {stats['max_tracking_error_rad']:.4f} rad",
         f"stopped by            {stats['stop_reason']}",
-        f"torque off at exit    {'yes' if stats['torque_off_at_exit'] else 'NO ' + str(stats['unreachable_at_exit'])}",
+        f"torque off at exit    {_torque_text(stats)}",
     ]
     for f in stats["faults"]:
         who = f"actuator {f['actuator_id']}" if f["actuator_id"] is not None else "bus"
