@@ -186,6 +186,12 @@ class Model:
         for j, (master, coef) in dependent.items():
             self.dep.append((int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j]), col_of_joint[master],
                              int(m.jnt_qposadr[master]), coef))
+        # The same data as arrays, for the vectorised polynomial evaluation.
+        self._dep_adr = np.array([d[0] for d in self.dep], dtype=int)
+        self._dep_dof = np.array([d[1] for d in self.dep], dtype=int)
+        self._dep_col = np.array([d[2] for d in self.dep], dtype=int)
+        self._dep_madr = np.array([d[3] for d in self.dep], dtype=int)
+        self._dep_coef = np.array([d[4] for d in self.dep]).reshape(-1, 5)
         self.G0 = np.zeros((m.nv, self.n))
         if self.has_root:
             self.G0[:6, :6] = np.eye(6)
@@ -276,6 +282,8 @@ class Model:
         self.contact_names = tuple(c.name for c in self.contacts)
         self._contact_body = np.array([c.body for c in self.contacts])
         self._contact_local = np.array([c.local for c in self.contacts])
+        self._contact_bodies = np.unique(self._contact_body)
+        self._contact_slot = np.searchsorted(self._contact_bodies, self._contact_body)
 
     # ------------------------------------------------------------------ loads
     def resolve_segment(self, segment: str) -> tuple[int, np.ndarray | None]:
@@ -324,17 +332,19 @@ class Model:
         qpos = self.m.qpos0.copy()
         qpos[: self.nq_root] = q[: self.nq_root]
         qpos[self._jqpos] = q[self.nq_root:]
-        for adr, _, _, madr, c in self.dep:
-            x = qpos[madr] - self.m.qpos0[madr]
-            qpos[adr] = self.m.qpos0[adr] + c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * c[4])))
+        if len(self._dep_adr):
+            x = qpos[self._dep_madr] - self.m.qpos0[self._dep_madr]
+            c = self._dep_coef
+            qpos[self._dep_adr] = self.m.qpos0[self._dep_adr] + c[:, 0] + x * (c[:, 1] + x * (c[:, 2] + x * (c[:, 3] + x * c[:, 4])))
         return qpos
 
     def coupling(self, q: np.ndarray) -> np.ndarray:
         """G = ∂q_full/∂θ (nv × n) at q."""
         G = self.G0.copy()
-        for _, dof, col, madr, c in self.dep:
-            x = q[self.nq_root + col - self.n_root] - self.m.qpos0[madr]
-            G[dof, col] = c[1] + x * (2 * c[2] + x * (3 * c[3] + x * 4 * c[4]))
+        if len(self._dep_adr):
+            x = q[self.nq_root + self._dep_col - self.n_root] - self.m.qpos0[self._dep_madr]
+            c = self._dep_coef
+            G[self._dep_dof, self._dep_col] = c[:, 1] + x * (2 * c[:, 2] + x * (3 * c[:, 3] + x * 4 * c[:, 4]))
         return G
 
     def integrate(self, q: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
@@ -423,14 +433,28 @@ class Model:
             Jcom_sum += lm * Jp
             mass += lm
         k = len(self.contacts)
-        cpos = np.zeros((k, 3))
-        Jcon = np.zeros((k, 3, self.n))
-        for i in range(k):
-            bid = self._contact_body[i]
-            p = d.xpos[bid] + d.xmat[bid].reshape(3, 3) @ self._contact_local[i]
-            cpos[i] = p
-            mujoco.mj_jac(m, d, self._jac, None, p, bid)
-            Jcon[i] = self._jac @ G
+        if k:
+            # One body Jacobian per foot segment, then every point from it (v = v_b + ω × r):
+            # far fewer MuJoCo calls than one mj_jac per point.
+            Jb = np.zeros((len(self._contact_bodies), 6, m.nv))
+            for j, bid in enumerate(self._contact_bodies):
+                mujoco.mj_jacBody(m, d, self._jac, self._jacr, bid)
+                Jb[j, :3], Jb[j, 3:] = self._jac, self._jacr
+            xpos = d.xpos[self._contact_body]
+            xmat = d.xmat[self._contact_body].reshape(-1, 3, 3)
+            r = np.einsum("kij,kj->ki", xmat, self._contact_local)
+            cpos = xpos + r
+            JbG = Jb @ G
+            Jp = JbG[self._contact_slot, :3]
+            w = JbG[self._contact_slot, 3:]
+            rx, ry, rz = r[:, 0:1], r[:, 1:2], r[:, 2:3]
+            # ω × r written out: np.cross is several times slower on these small arrays.
+            Jcon = np.stack([Jp[:, 0] + w[:, 1] * rz - w[:, 2] * ry,
+                             Jp[:, 1] + w[:, 2] * rx - w[:, 0] * rz,
+                             Jp[:, 2] + w[:, 0] * ry - w[:, 1] * rx], axis=1)
+        else:
+            cpos = np.zeros((0, 3))
+            Jcon = np.zeros((0, 3, self.n))
         st = State(q=q.copy(), qpos=qpos, G=G, length=length, B=B, f_min=f_min, f_max=f_max,
                    df_min_dL=dmin, df_max_dL=dmax, com=com_sum / mass, J_com=Jcom_sum / mass,
                    total_mass=mass, tau_gravity=tau, contact_pos=cpos, J_contact=Jcon)

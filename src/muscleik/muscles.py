@@ -45,6 +45,18 @@ class MuscleParams:
     def optimal_length(self) -> np.ndarray:
         return (self.lr1 - self.lr0) / np.maximum(_MINVAL, self.range1 - self.range0)
 
+    def __post_init__(self):
+        # Curve constants that depend on the parameters only (the hot path reuses them).
+        a = 0.5 * (self.lmin + 1.0)
+        b = 0.5 * (1.0 + self.lmax)
+        c = {
+            "inv_L0": 1.0 / np.maximum(_MINVAL, self.optimal_length),
+            "w1": np.maximum(_MINVAL, a - self.lmin), "w2": np.maximum(_MINVAL, 1.0 - a),
+            "w3": np.maximum(_MINVAL, b - 1.0), "w4": np.maximum(_MINVAL, self.lmax - b),
+            "a": a, "b": b,
+        }
+        object.__setattr__(self, "_c", c)
+
 
 def normalised_length(p: MuscleParams, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Normalised fibre length l~ (1 = optimal) and dl~/dL (1/m)."""
@@ -52,60 +64,29 @@ def normalised_length(p: MuscleParams, length: np.ndarray) -> tuple[np.ndarray, 
     return p.range0 + (length - p.lr0) / L0, 1.0 / L0
 
 
-def active_length_curve(x: np.ndarray, lmin: np.ndarray, lmax: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """MuJoCo's normalised active force-length curve FL(x) and dFL/dx."""
-    a = 0.5 * (lmin + 1.0)
-    b = 0.5 * (1.0 + lmax)
-    fl = np.zeros_like(x)
-    d = np.zeros_like(x)
-    inside = (x >= lmin) & (x <= lmax)
-    s1 = inside & (x <= a)
-    s2 = inside & (x > a) & (x <= 1.0)
-    s3 = inside & (x > 1.0) & (x <= b)
-    s4 = inside & (x > b)
-    w1 = np.maximum(_MINVAL, a - lmin)
-    w2 = np.maximum(_MINVAL, 1.0 - a)
-    w3 = np.maximum(_MINVAL, b - 1.0)
-    w4 = np.maximum(_MINVAL, lmax - b)
-    u = (x - lmin) / w1
-    fl = np.where(s1, 0.5 * u * u, fl)
-    d = np.where(s1, u / w1, d)
-    u = (1.0 - x) / w2
-    fl = np.where(s2, 1.0 - 0.5 * u * u, fl)
-    d = np.where(s2, u / w2, d)
-    u = (x - 1.0) / w3
-    fl = np.where(s3, 1.0 - 0.5 * u * u, fl)
-    d = np.where(s3, -u / w3, d)
-    u = (lmax - x) / w4
-    fl = np.where(s4, 0.5 * u * u, fl)
-    d = np.where(s4, -u / w4, d)
-    return fl, d
-
-
-def passive_length_curve(x: np.ndarray, lmax: np.ndarray, fpmax: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """MuJoCo's normalised passive force curve FP(x) (times fpmax) and its derivative."""
-    b = 0.5 * (1.0 + lmax)
-    w = np.maximum(_MINVAL, b - 1.0)
-    u = (x - 1.0) / w
-    quad = (x > 1.0) & (x <= b)
-    lin = x > b
-    fp = np.where(quad, fpmax * 0.5 * u * u, 0.0)
-    d = np.where(quad, fpmax * u / w, 0.0)
-    v = (x - b) / w
-    fp = np.where(lin, fpmax * (0.5 + v), fp)
-    d = np.where(lin, fpmax / w, d)
-    return fp, d
-
-
 def force_bounds(p: MuscleParams, length: np.ndarray):
     """Tension bounds at zero velocity (newtons, tension positive) and their length derivatives.
 
     f_min = F0·FP(l~) (activation 0: passive force), f_max = F0·(FL(l~) + FP(l~)) (activation 1;
-    FV(0) = 1). Returns (f_min, f_max, df_min/dL, df_max/dL), derivatives in N/m.
+    FV(0) = 1). Returns (f_min, f_max, df_min/dL, df_max/dL), derivatives in N/m. Same curves as
+    `active_length_curve`/`passive_length_curve`, with the parameter-only constants precomputed.
     """
-    x, dx = normalised_length(p, length)
-    fl, dfl = active_length_curve(x, p.lmin, p.lmax)
-    fp, dfp = passive_length_curve(x, p.lmax, p.fpmax)
-    f_min = p.f0 * fp
-    f_max = p.f0 * (fl + fp)
-    return f_min, f_max, p.f0 * dfp * dx, p.f0 * (dfl + dfp) * dx
+    c = p._c
+    x = p.range0 + (length - p.lr0) * c["inv_L0"]
+    left = x <= 1.0
+    outer = np.where(left, x <= c["a"], x > c["b"])
+    w = np.where(left, np.where(outer, c["w1"], c["w2"]), np.where(outer, c["w4"], c["w3"]))
+    end = np.where(outer, np.where(left, p.lmin, p.lmax), 1.0)
+    u = np.abs(x - end) / w
+    sign = np.where(left, 1.0, -1.0)
+    fl = np.where(outer, 0.5 * u * u, 1.0 - 0.5 * u * u)
+    dfl = sign * u / w
+    inside = (x >= p.lmin) & (x <= p.lmax)
+    fl = np.where(inside, fl, 0.0)
+    dfl = np.where(inside, dfl, 0.0)
+    v = np.maximum(x - 1.0, 0.0) / c["w3"]
+    quad = v <= 1.0
+    fp = p.fpmax * np.where(quad, 0.5 * v * v, v - 0.5)
+    dfp = np.where(quad, v, 1.0) * (p.fpmax / c["w3"])
+    k = p.f0 * c["inv_L0"]
+    return p.f0 * fp, p.f0 * (fl + fp), k * dfp, k * (dfl + dfp)

@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass, field
 
 import daqp
+import mujoco
 import numpy as np
 
 from muscleik.model import GRAVITY, SIDE_NAMES, SIDES, Model, State
@@ -98,6 +99,7 @@ class Statics:
         self.pad_stiffness = pad_stiffness
         self._is_heel = np.array([c.kind == "heel" for c in model.contacts], bool)
         self._warm: tuple | None = None  # (key, sense)
+        self._setup_branches()
 
     # ------------------------------------------------------------------ problem data
     def contact_mask(self, st: State, tol: float = CONTACT_TOL) -> np.ndarray:
@@ -155,7 +157,8 @@ class Statics:
         nm = len(m.muscle_names)
         if self.ground == "contact":
             idx = np.flatnonzero(mask)
-            Jc = np.concatenate([st.J_contact[i].T @ self.D for i in idx], axis=1) if idx.size else np.zeros((m.n, 0))
+            # Columns of point i: J_iᵀ D (its four pyramid edges), all points at once.
+            Jc = np.einsum("kin,ie->nke", st.J_contact[idx], self.D).reshape(m.n, 4 * idx.size)
             A = np.hstack([st.B, Jc])
             b = st.tau_required.copy()
             nb = Jc.shape[1]
@@ -296,6 +299,82 @@ class Statics:
                              self.ground, status, dofs, solve_ms=ms)
 
     # ------------------------------------------------------------------ sensitivity
+    def _setup_branches(self) -> None:
+        """Which leg (branch of the kinematic tree below the root) each coordinate, muscle and
+        contact point belongs to. Coordinates of different legs can then be perturbed together
+        in one model evaluation: no muscle, contact point or joint row depends on both, and the
+        root rows (which do) are differentiated in closed form. Used with the contact ground
+        model and point-mass loads only; otherwise every coordinate gets its own evaluation."""
+        m = self.model
+        mm = m.m
+        self._branch = {}
+        self._groups_ok = False
+        if not m.has_root or self.ground != "contact" or any(np.any(t[3]) for t in m._load_terms):
+            return
+
+        root_body = int(mm.jnt_bodyid[0])
+
+        def branch_of(b: int) -> int:
+            """The jointed body closest to the root on the path from body b up to the root."""
+            top = -1
+            while b != root_body and b > 0:
+                if mm.body_jntnum[b] > 0:
+                    top = b
+                b = int(mm.body_parentid[b])
+            return top
+
+        for k, jid in enumerate(m.joint_ids):
+            self._branch[m.n_root + k] = branch_of(int(mm.jnt_bodyid[jid]))
+        st = m.evaluate(m.standing_posture() if m.contacts else m.posture_from_angles({}))
+        mus = []
+        for i in range(len(m.muscle_names)):
+            brs = {self._branch[c] for c in range(m.n_root, m.n) if abs(st.B[c, i]) > 0}
+            if len(brs) != 1:
+                return  # a muscle spanning both legs (or none): no grouping
+            mus.append(brs.pop())
+        self._muscle_branch = np.array(mus)
+        cb = [branch_of(c.body) for c in m.contacts]
+        self._contact_branch = np.array(cb)
+        self._row_branch = np.array([-1] * m.n_root + [self._branch[c] for c in range(m.n_root, m.n)])
+        self._groups_ok = len(set(self._branch.values())) >= 2
+
+    def _perturbation_groups(self, coords):
+        if not getattr(self, "_groups_ok", False):
+            return [(c,) for c in coords]
+        by_branch: dict[int, list[int]] = {}
+        singles = []
+        for c in coords:
+            if c in self._branch:
+                by_branch.setdefault(self._branch[c], []).append(c)
+            else:
+                singles.append((c,))
+        lists = list(by_branch.values())
+        groups = [tuple(l[k] for l in lists if k < len(l)) for k in range(max(map(len, lists), default=0))]
+        return singles + groups
+
+    def _column_branches(self, mask, act, nx, nm, nrows):
+        if not getattr(self, "_groups_ok", False):
+            return None, None
+        cols = np.empty(nx, dtype=int)
+        cols[:nm] = self._muscle_branch
+        pts = np.flatnonzero(mask)
+        cols[nm:] = np.repeat(self._contact_branch[pts], 4)
+        heel_rows = [self._contact_branch[i] for i in pts if self._is_heel[i]] if self.heel_pad > 0 else []
+        rows = np.concatenate([self._row_branch, np.array(heel_rows, dtype=int)[act] if len(heel_rows) else np.zeros(0, int)])
+        assert len(rows) == nrows
+        return cols, rows
+
+    def _root_gravity_derivative(self, st: State, c: int) -> np.ndarray:
+        """∂/∂θ_c of the root-rotation rows of −τ_gravity, for a joint coordinate θ_c.
+
+        Those rows are Rᵀ((c_com − p_root) × M g) (free-joint rotations are local): with the root
+        fixed only the COM moves, so the derivative is −Rᵀ(M ∂c_com/∂θ_c × g).
+        """
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, st.qpos[3:7])
+        g = np.array([0.0, 0.0, -GRAVITY])
+        return -(R.reshape(3, 3).T @ np.cross(st.total_mass * st.J_com[:, c], g))
+
     def sensitivity(self, q: np.ndarray, res: StaticsResult, st: State | None = None, *,
                     step: float = 1e-6, coords: np.ndarray | None = None) -> np.ndarray:
         """∂f/∂θ (m × n) at posture q for the solution `res`, active set and contact set fixed.
@@ -339,23 +418,38 @@ class Statics:
         K[nf:, :nf] = Af
         if coords is None:
             coords = np.arange(3 if m.has_root else 0, m.n)
+        coords = list(coords)
+        col = {c: j for j, c in enumerate(coords)}
         rhs = np.zeros((nf + ne, len(coords)))
         dxX = np.zeros((int(fixed.sum()), len(coords)))
-        for j, c in enumerate(coords):
+        branch_cols, branch_rows = self._column_branches(mask, act, nx, nm, A.shape[0])
+        for group in self._perturbation_groups(coords):
             e = np.zeros(m.n)
-            e[c] = step
+            e[list(group)] = step
             stp = m.evaluate(m.integrate(q, e))
             A2, b2, lo2, up2, _, _ = self.problem(stp, mask)
             C2, d2 = self._ineq(stp, mask, nx, nm)
             A2 = np.vstack([A2, C2[act]])
             b2 = np.concatenate([b2, d2[act]])
-            dA = (A2 - A) / step
-            db = (b2 - b) / step
+            dA_all = (A2 - A) / step
+            db_all = (b2 - b) / step
             with np.errstate(invalid="ignore"):
-                dbound = np.where(at_lower, lo2 - lower, up2 - upper) / step
-            dxX[:, j] = dbound[fixed]
-            rhs[:nf, j] = -(dA[:, free].T @ nu)
-            rhs[nf:, j] = db - dA @ x - A[:, fixed] @ dxX[:, j]
+                dbound_all = np.where(at_lower, lo2 - lower, up2 - upper) / step
+            for c in group:
+                j = col[c]
+                if len(group) == 1:
+                    dA, db, dbound = dA_all, db_all, dbound_all
+                else:
+                    # Each coordinate of the group owns the columns/rows of its own leg.
+                    br = self._branch[c]
+                    cm = branch_cols == br
+                    dA = np.where(cm[None, :], dA_all, 0.0)
+                    dbound = np.where(cm, dbound_all, 0.0)
+                    db = np.where(branch_rows == br, db_all, 0.0)
+                    db[3:6] = self._root_gravity_derivative(st, c)
+                dxX[:, j] = dbound[fixed]
+                rhs[:nf, j] = -(dA[:, free].T @ nu)
+                rhs[nf:, j] = db - dA @ x - A[:, fixed] @ dxX[:, j]
         try:
             sol = np.linalg.solve(K, rhs)
         except np.linalg.LinAlgError:
