@@ -14,6 +14,8 @@ BENCHMARKS: dict[str, str] = {
     "static_opt_cold_ms": "muscleik.benchmarks.bench_core:static_opt_cold_ms",
     "static_opt_warm_ms": "muscleik.benchmarks.bench_core:static_opt_warm_ms",
     "sensitivity_ms": "muscleik.benchmarks.bench_core:sensitivity_ms",
+    "ik_step_ms": "muscleik.benchmarks.bench_ik:ik_step_ms",
+    "min_norm_step_ms": "muscleik.benchmarks.bench_ik:min_norm_step_ms",
     "dxl_cycle_thread_ms": "muscleik.benchmarks.bench_dynamixel:dxl_cycle_thread_ms",
     "dxl_cycle_process_ms": "muscleik.benchmarks.bench_dynamixel:dxl_cycle_process_ms",
     "can_cycle_ms": "muscleik.benchmarks.bench_can:can_cycle_ms",
