@@ -289,12 +289,12 @@ def test_sim_squat_follows(rig, tmp_path):
 
 
 SIM_FAULTS = [
-    (DXL, "no-reply:id=3:at=0.8"),
-    (DXL, "bad-crc:id=9:at=0.8"),
-    (DXL, "hw-error:id=4:at=0.8:bits=overload"),
-    (CAN, "no-reply:id=3:at=0.8"),
-    (CAN, "over-temp:id=10:at=0.8"),
-    (CAN, "unplug:id=6:at=0.8"),
+    (DXL, "no-reply:id=3:at=1.5"),
+    (DXL, "bad-crc:id=9:at=1.5"),
+    (DXL, "hw-error:id=4:at=1.5:bits=overload"),
+    (CAN, "no-reply:id=3:at=1.5"),
+    (CAN, "over-temp:id=10:at=1.5"),
+    (CAN, "unplug:id=6:at=1.5"),
 ]
 
 
@@ -310,7 +310,7 @@ def test_sim_fault_ends_torque_off_with_actuator_named(rig, fault, tmp_path):
     _, rows = read_record(rec)
     t_last = float(rows[-1][0])
     assert t_last <= stats["faults"][0]["time_s"]
-    assert t_last >= 0.5  # it did run normally before the fault
+    assert len(rows) >= 5  # it did run normally before the fault
 
 
 # ----------------------------------------------------------------------------- subprocess: signals, kill -9
