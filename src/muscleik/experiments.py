@@ -134,7 +134,8 @@ def summary(run: Run) -> dict:
         "statuses": sorted({f.status for f in run.frames}),
         "formulation": {"ground": cfg.ground, "weight": cfg.weight, "pelvis": cfg.pelvis,
                         "pelvis_orientation": cfg.pelvis_orientation, "joint_limits": "on" if cfg.joint_limits else "off",
-                        "lower_rows": cfg.lower_rows, "heel_pad": cfg.heel_pad},
+                        "lower_rows": cfg.lower_rows, "heel_pad": cfg.heel_pad,
+                        "heel_spring": cfg.heel_spring},
         "depth_m": run.frames[-1].pelvis_drop if run.name == "squat" else run.frames[-1].pelvis_fwd,
     }
     if run.name == "pelvis-forward":
@@ -257,14 +258,23 @@ MATRIX_AXES = {
     "ground": ("contact", "prescribed"),
     "weight": ("newton", "normalised"),
     "pelvis": ("xyz", "height"),
-    "heel_pad": (0.0, 0.005),
 }
+# Heel models: rigid (in contact within 1 mm), a 5 mm pad whose force capacity falls as the heel
+# rises, and a 5 mm preloaded spring pad (contact ground model only).
+HEEL_MODELS = {"rigid": {}, "pad": {"heel_pad": 0.005}, "spring": {"heel_pad": 0.005, "heel_spring": 2.2e4}}
 MATRIX_LOADS = (0.0, 20.0, 40.0)
 
 
 def matrix_variants(axes: dict = MATRIX_AXES) -> list[IKConfig]:
     keys = list(axes)
-    return [IKConfig(**dict(zip(keys, combo))) for combo in itertools.product(*(axes[k] for k in keys))]
+    out = []
+    for combo in itertools.product(*(axes[k] for k in keys)):
+        base = dict(zip(keys, combo))
+        for heel, extra in HEEL_MODELS.items():
+            if extra and base.get("ground") == "prescribed":
+                continue
+            out.append(IKConfig(**base, **extra))
+    return out
 
 
 def run_matrix(depth: float = 0.28, step: float = 0.01, variants=None, progress=None) -> list[dict]:
@@ -273,7 +283,8 @@ def run_matrix(depth: float = 0.28, step: float = 0.01, variants=None, progress=
     variants = variants or matrix_variants()
     model = Model()
     for v_i, cfg in enumerate(variants):
-        row = {"variant": _variant_name(cfg), "config": {k: getattr(cfg, k) for k in MATRIX_AXES}}
+        row = {"variant": _variant_name(cfg),
+               "config": {k: getattr(cfg, k) for k in (*MATRIX_AXES, "heel_pad", "heel_spring")}}
         for load in MATRIX_LOADS:
             run = run_experiment("squat", depth=depth, step=step, load_kg=load, config=cfg, model=model)
             s = summary(run)
@@ -287,11 +298,12 @@ def run_matrix(depth: float = 0.28, step: float = 0.01, variants=None, progress=
 
 
 def _variant_name(cfg: IKConfig) -> str:
-    return f"{cfg.ground}/{cfg.weight}/{cfg.pelvis}/pad{cfg.heel_pad * 1000:.0f}mm"
+    heel = "spring" if cfg.heel_spring > 0 else ("pad" if cfg.heel_pad > 0 else "rigid")
+    return f"{cfg.ground}/{cfg.weight}/{cfg.pelvis}/{heel}"
 
 
 def matrix_markdown(rows: list[dict]) -> str:
-    lines = ["| variant (ground/weight/pelvis/heel pad) | heel rise 0 kg (mm) | 20 kg | 40 kg | ankle at heel-off 0 kg (deg) | "
+    lines = ["| variant (ground/weight/pelvis/heel) | heel rise 0 kg (mm) | 20 kg | 40 kg | ankle at heel-off 0 kg (deg) | "
              "COM from heel 0 kg / 40 kg (cm) | (1) | (2) | problems |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:

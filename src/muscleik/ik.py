@@ -54,6 +54,7 @@ class IKConfig:
     polygon_margin: float = 0.005  # m inside the support polygon
     contact_tol: float = CONTACT_TOL
     heel_pad: float = 0.0  # m; > 0: compliant heel pad in the contact statics (see Statics)
+    heel_spring: float = 0.0  # N/m; > 0 (with heel_pad): the pad is a preloaded spring (see Statics)
 
     def __post_init__(self):
         checks = {"criterion": CRITERIA, "ground": ("contact", "prescribed"), "weight": ("newton", "normalised"),
@@ -74,6 +75,7 @@ class StepContext:
     mask: np.ndarray
     statics: StaticsResult | None
     dfdq: np.ndarray | None  # (m, n)
+    dxdq: np.ndarray | None = None  # (m + 4·contacts, n): all statics unknowns
 
 
 # ---------------------------------------------------------------------- tasks (equalities)
@@ -182,14 +184,20 @@ class SegmentPosition:
 
 # ---------------------------------------------------------------------- constraints (G Δθ ≤ h)
 class FloorContact:
-    """Every foot point stays on or above the floor: z + J_z Δθ ≥ 0."""
+    """Every foot point stays on or above the floor: z + J_z Δθ ≥ 0 (a heel on a spring pad may
+    sink into the pad by up to its thickness: z ≥ −pad)."""
 
     name = "floor"
 
     def rows(self, ctx: StepContext):
+        z = ctx.st.contact_pos[:, 2]
+        floor = np.zeros_like(z)
+        if ctx.config.heel_spring > 0:
+            heel = np.array([c.kind == "heel" for c in ctx.model.contacts])
+            floor[heel] = -ctx.config.heel_pad
         # 0.1 µm of slack: the toes points also sit in the toes-fixed equalities, and rounding in
         # their drift correction must not make the two contradict each other.
-        return -ctx.st.J_contact[:, 2, :], np.maximum(ctx.st.contact_pos[:, 2], 0.0) + 1e-7
+        return -ctx.st.J_contact[:, 2, :], np.maximum(z - floor, 0.0) + 1e-7
 
 
 class SupportPolygon:
@@ -234,6 +242,23 @@ class MuscleBounds:
             G.append((dmin - df)[lo])
             h.append(np.maximum(f - st.f_min, 0.0)[lo])
         return np.vstack(G), np.concatenate(h)
+
+
+class ContactForceBounds:
+    """The ground can only push: contact pyramid weights β + ∂β/∂θ Δθ ≥ 0 (the contact-force
+    counterpart of the muscle rows). Keeps a step from leading into a posture whose statics has
+    no solution, e.g. a heel pressed so deep into its pad that it would lift the body."""
+
+    name = "contact force bounds"
+
+    def rows(self, ctx: StepContext):
+        if ctx.dxdq is None or ctx.statics is None or ctx.statics.ground != "contact":
+            return np.zeros((0, ctx.model.n)), np.zeros(0)
+        nm = len(ctx.model.muscle_names)
+        beta = ctx.statics.x[nm:]
+        dbeta = ctx.dxdq[nm:]
+        free = beta > 1e-9  # a weight at zero moves with its bound (0): its row is 0·Δθ ≤ 0
+        return -dbeta[free], beta[free]
 
 
 # ---------------------------------------------------------------------- criteria
@@ -355,7 +380,8 @@ def solve_step(ctx: StepContext, tasks: Sequence, constraints: Sequence) -> Step
     plans = [(1.0, set(), False), (0.5, set(), False), (0.2, set(), False),
              (1.0, {"muscle lower rows"}, False), (0.2, {"muscle lower rows"}, False),
              (1.0, {MuscleBounds.name}, False), (0.2, {MuscleBounds.name}, False),
-             (1.0, {MuscleBounds.name}, True)]
+             (1.0, {MuscleBounds.name, ContactForceBounds.name}, False),
+             (1.0, {MuscleBounds.name, ContactForceBounds.name}, True)]
     if cfg.lower_rows == "off":
         plans = [(s, d | {"muscle lower rows"}, p) for s, d, p in plans]
     for scale, drop, soft in plans:
@@ -415,7 +441,7 @@ class IK:
         self.model = model
         self.config = config
         model.set_joint_limits(config.joint_limits)
-        self.statics = Statics(model, config.ground, heel_pad=config.heel_pad)
+        self.statics = Statics(model, config.ground, heel_pad=config.heel_pad, heel_spring=config.heel_spring)
         self.q0 = model.standing_posture() if q0 is None else np.array(q0, float)
         self.reset()
 
@@ -463,6 +489,7 @@ class IK:
         cons = [FloorContact(), SupportPolygon()]
         if self.config.criterion == "muscle":
             cons.append(MuscleBounds(lower=self.config.lower_rows == "hard"))
+            cons.append(ContactForceBounds())
         return cons
 
     def context(self, q: np.ndarray) -> StepContext:
@@ -473,7 +500,8 @@ class IK:
         if self.config.criterion == "muscle":
             res = self.statics.solve(st, mask)
             if res.feasible:
-                dfdq = self.statics.sensitivity(q, res, st)
+                dfdq, dxdq = self.statics.sensitivity(q, res, st, full=True)
+                return StepContext(m, self.config, q, st, mask, res, dfdq, dxdq)
         return StepContext(m, self.config, q, st, mask, res, dfdq)
 
     def step(self, pelvis_target) -> tuple[np.ndarray, StepResult, StepContext]:

@@ -83,7 +83,8 @@ class Statics:
     """Static optimisation on a `Model`; keeps the last active set to warm-start the next solve."""
 
     def __init__(self, model: Model, ground: str = "contact", *, contact_weight: float = 1e-4,
-                 friction: float = FRICTION, heel_pad: float = 0.0, pad_stiffness: float = 2e5):
+                 friction: float = FRICTION, heel_pad: float = 0.0, pad_stiffness: float = 2e5,
+                 heel_spring: float = 0.0):
         if ground not in GROUND_MODELS:
             raise ValueError(f"unknown ground model {ground!r}; choose one of {', '.join(GROUND_MODELS)}")
         self.model = model
@@ -97,6 +98,13 @@ class Statics:
             raise ValueError("heel_pad must be ≥ 0 m and needs the contact ground model")
         self.heel_pad = heel_pad
         self.pad_stiffness = pad_stiffness
+        # Heel spring (contact model only): the heel points are not force unknowns; each pushes
+        # up with heel_spring·(heel_pad − z) while z < heel_pad, like a preloaded fat pad whose
+        # force is set by the posture. The heel then unloads smoothly as it rises and the force
+        # change that causes is part of ∂f/∂θ.
+        if heel_spring < 0 or (heel_spring > 0 and heel_pad <= 0):
+            raise ValueError("heel_spring must be ≥ 0 N/m and needs heel_pad > 0 m")
+        self.heel_spring = heel_spring
         self._is_heel = np.array([c.kind == "heel" for c in model.contacts], bool)
         self._warm: tuple | None = None  # (key, sense)
         self._setup_branches()
@@ -109,6 +117,14 @@ class Statics:
         if self.heel_pad > 0:
             mask |= self._is_heel & (z < self.heel_pad)
         return mask
+
+    def heel_spring_forces(self, st: State) -> np.ndarray:
+        """(k, 3) heel-spring forces (zero for the other points and when the spring is off)."""
+        F = np.zeros((len(self.model.contacts), 3))
+        if self.heel_spring > 0:
+            z = st.contact_pos[:, 2]
+            F[:, 2] = np.where(self._is_heel, self.heel_spring * np.maximum(0.0, self.heel_pad - z), 0.0)
+        return F
 
     def prescribed_contact_forces(self, st: State, mask: np.ndarray) -> np.ndarray:
         """Ground force per point for the `prescribed` model: weight split by the lever rule.
@@ -156,11 +172,15 @@ class Statics:
         m = self.model
         nm = len(m.muscle_names)
         if self.ground == "contact":
+            if self.heel_spring > 0:
+                mask = mask & ~self._is_heel
             idx = np.flatnonzero(mask)
             # Columns of point i: J_iᵀ D (its four pyramid edges), all points at once.
             Jc = np.einsum("kin,ie->nke", st.J_contact[idx], self.D).reshape(m.n, 4 * idx.size)
             A = np.hstack([st.B, Jc])
             b = st.tau_required.copy()
+            if self.heel_spring > 0:
+                b -= np.einsum("kin,ki->n", st.J_contact, self.heel_spring_forces(st))
             nb = Jc.shape[1]
             lower = np.concatenate([st.f_min, np.zeros(nb)])
             upper = np.concatenate([st.f_max, np.full(nb, np.inf)])
@@ -176,7 +196,7 @@ class Statics:
 
     def _ineq(self, st: State, mask: np.ndarray, nx: int, nm: int):
         """Heel-pad capacity rows: Σ β (the normal force) of a heel point ≤ k·(pad − z)."""
-        if self.heel_pad <= 0 or self.ground != "contact":
+        if self.heel_pad <= 0 or self.ground != "contact" or self.heel_spring > 0:
             return np.zeros((0, nx)), np.zeros(0)
         idx = np.flatnonzero(mask)
         rows, rhs = [], []
@@ -256,7 +276,9 @@ class Statics:
         self._warm = (key, new_sense)
         if self.ground == "contact":
             beta = x[nm:].reshape(-1, 4)
-            cf[np.flatnonzero(mask)] = beta @ self.D.T
+            bmask = mask & ~self._is_heel if self.heel_spring > 0 else mask
+            cf[np.flatnonzero(bmask)] = beta @ self.D.T
+            cf += self.heel_spring_forces(st)
             base_res = np.zeros(m.n_root)
         else:
             tau_c = np.einsum("kin,ki->n", st.J_contact, cf)
@@ -309,7 +331,8 @@ class Statics:
         mm = m.m
         self._branch = {}
         self._groups_ok = False
-        if not m.has_root or self.ground != "contact" or any(np.any(t[3]) for t in m._load_terms):
+        if (not m.has_root or self.ground != "contact" or self.heel_spring > 0
+                or any(np.any(t[3]) for t in m._load_terms)):
             return
 
         root_body = int(mm.jnt_bodyid[0])
@@ -357,7 +380,7 @@ class Statics:
             return None, None
         cols = np.empty(nx, dtype=int)
         cols[:nm] = self._muscle_branch
-        pts = np.flatnonzero(mask)
+        pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)
         cols[nm:] = np.repeat(self._contact_branch[pts], 4)
         heel_rows = [self._contact_branch[i] for i in pts if self._is_heel[i]] if self.heel_pad > 0 else []
         rows = np.concatenate([self._row_branch, np.array(heel_rows, dtype=int)[act] if len(heel_rows) else np.zeros(0, int)])
@@ -376,13 +399,13 @@ class Statics:
         return -(R.reshape(3, 3).T @ np.cross(st.total_mass * st.J_com[:, c], g))
 
     def sensitivity(self, q: np.ndarray, res: StaticsResult, st: State | None = None, *,
-                    step: float = 1e-6, coords: np.ndarray | None = None) -> np.ndarray:
+                    step: float = 1e-6, coords: np.ndarray | None = None, full: bool = False):
         """∂f/∂θ (m × n) at posture q for the solution `res`, active set and contact set fixed.
 
         Implicit differentiation of the KKT conditions of the QP; the model derivatives are
         forward differences of the model quantities with step `step` (rad or m). Root
         translations have zero derivative (nothing in the problem depends on them) and are
-        skipped.
+        skipped. `full=True` also returns ∂x/∂θ of all unknowns (muscles, then contact β).
         """
         if not res.feasible:
             raise StaticsError("no sensitivity at an infeasible posture: " + res.status)
@@ -457,6 +480,9 @@ class Statics:
         dx = np.zeros((nx, len(coords)))
         dx[free] = sol[:nf]
         dx[fixed] = dxX
-        out = np.zeros((nm, m.n))
-        out[:, coords] = dx[:nm]
-        return out
+        out = np.zeros((nx, m.n))
+        out[:, coords] = dx
+        if full:
+            # Also ∂x/∂θ for every QP unknown (the contact pyramid weights β after the muscles).
+            return out[:nm], out
+        return out[:nm]
