@@ -14,6 +14,7 @@ import sys
 COMMAND_MODULES = [
     "muscleik.commands.core",  # statics, bench
     "muscleik.commands.experiment",  # experiment
+    "muscleik.commands.demo",  # demo
     "muscleik.commands.rig",  # run, calibrate
     "muscleik.commands.bus",  # scan, sim-bus
 ]

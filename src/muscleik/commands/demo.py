@@ -1,0 +1,146 @@
+"""`muscleik demo`: the main job on the embedded default.
+
+The squat trajectory drives the muscle IK on MyoLeg, the postures go through the rig mapping and
+safety layer to 12 emulated Dynamixel servos (the real SDK talking Protocol 2.0 over a
+pseudo-terminal), and the measured servo positions come back. Prints a summary table, writes the
+recording and plots.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="squat on the simulated Dynamixel leg rig through the muscle IK (~10 s)")
+    p.add_argument("--config", default="dynamixel_leg", help="rig config (name or path)")
+    p.add_argument("--criterion", choices=("muscle", "min_norm", "weighted"), default="muscle")
+    p.add_argument("--rate", type=float, default=100.0, help="loop rate, Hz")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds")
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo)
+
+
+class _HeelWatch:
+    """Wraps the loop's IK solver to note the heel heights of every posture it returns."""
+
+    def __init__(self, solver):
+        self.solver = solver
+        self.joint_names = solver.joint_names
+        self.heel = []  # (t, left m, right m)
+        self._heel_idx = {s: [i for i, c in enumerate(solver.model.contacts) if c.side == s and c.kind == "heel"]
+                          for s in ("l", "r")}
+        self._t0 = time.monotonic()
+
+    def _note(self):
+        st = self.solver.model.evaluate(self.solver.ik.q)
+        z = st.contact_pos[:, 2]
+        self.heel.append((time.monotonic() - self._t0, float(z[self._heel_idx["l"]].max()),
+                          float(z[self._heel_idx["r"]].max())))
+
+    def reset(self):
+        r = self.solver.reset()
+        self._t0 = time.monotonic()
+        return r
+
+    def step(self, targets):
+        r = self.solver.step(targets)
+        self._note()
+        return r
+
+
+def _progress(stop: threading.Event, duration: float) -> None:
+    t0 = time.monotonic()
+    while not stop.wait(0.25):
+        t = time.monotonic() - t0
+        bar = int(30 * min(1.0, t / duration))
+        print(f"\rdemo: [{'#' * bar}{'.' * (30 - bar)}] {t:4.1f}/{duration:.0f} s", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+
+
+def _plots(record: Path, heel: list, out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(record) as fh:
+        rows = list(csv.DictReader(fh))
+    t = np.array([float(r["t_s"]) for r in rows])
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    for name in ("r_hip_pitch", "r_knee", "r_ankle_pitch"):
+        if f"{name}.cmd" in rows[0]:
+            ax[0].plot(t, [float(r[f"{name}.cmd"]) for r in rows], label=f"{name} commanded")
+            ax[0].plot(t, [float(r[f"{name}.pos"]) for r in rows], "--", label=f"{name} measured")
+    ax[0].set_xlabel("time (s)")
+    ax[0].set_ylabel("joint angle (rad)")
+    ax[0].set_title("rig joints: commanded vs measured")
+    ax[0].legend(fontsize=7)
+    if heel:
+        h = np.array(heel)
+        ax[1].plot(h[:, 0], 1000 * h[:, 1], label="left heel")
+        ax[1].plot(h[:, 0], 1000 * h[:, 2], label="right heel")
+    ax[1].set_xlabel("time (s)")
+    ax[1].set_ylabel("heel height (mm)")
+    ax[1].set_title("IK posture: heel height")
+    ax[1].legend(fontsize=7)
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    path = out / "demo.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def cmd_demo(args) -> int:
+    from muscleik.commands.rig import _summary_table, make_solver, open_bus
+    from muscleik.inputs import open_input
+    from muscleik.loop import ControlLoop, LoopOptions
+    from muscleik.rig import ConfigError, load_rig
+
+    try:
+        rig = load_rig(args.config)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    record = args.out / "demo_record.csv"
+    print(f"demo: loading the musculoskeletal model (MyoLeg, 80 muscles) and the {args.criterion} IK ...",
+          file=sys.stderr, flush=True)
+    solver = _HeelWatch(make_solver(args.criterion, args.rate))
+    source = open_input("trajectory:squat")
+    options = LoopOptions(rate_hz=args.rate, duration_s=args.duration, record=record)
+    print(f"demo: squat trajectory on {len(rig.joints)} emulated Dynamixel servos ({rig.name}), "
+          f"{args.rate:.0f} Hz for {args.duration:.0f} s", file=sys.stderr, flush=True)
+    stop = threading.Event()
+    bar = threading.Thread(target=_progress, args=(stop, args.duration), daemon=True)
+    bar.start()
+    try:
+        with open_bus(rig, True) as bus:
+            stats = ControlLoop(rig, bus, solver, source, options).run()
+    finally:
+        stop.set()
+        bar.join()
+    heel = solver.heel
+    stats["heel_rise_max_m"] = {"left": max((h[1] for h in heel), default=0.0),
+                                "right": max((h[2] for h in heel), default=0.0)}
+    stats["criterion"] = args.criterion
+    stats["plots"] = str(_plots(record, heel, args.out))
+    (args.out / "demo_summary.json").write_text(json.dumps(stats, indent=2, default=float))
+    if args.json:
+        print(json.dumps(stats, indent=2, default=float))
+    else:
+        print(_summary_table(stats))
+        hr = stats["heel_rise_max_m"]
+        print(f"heel rise (IK)        left {1000 * hr['left']:.1f} mm, right {1000 * hr['right']:.1f} mm (max over the run)")
+        print(f"plots                 {stats['plots']}")
+    return 3 if stats["faults"] or not stats["torque_off_at_exit"] else 0
