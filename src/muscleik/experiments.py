@@ -310,11 +310,11 @@ def matrix_markdown(rows: list[dict]) -> str:
         h = {k: 1000 * max(r[k]["heel_rise_m"].values()) for k in ("0kg", "20kg", "40kg")}
         lift = r["0kg"]["heel_lift_ankle_deg"]
         c0, c40 = 100 * r["0kg"]["com_ap_m"], 100 * r["40kg"]["com_ap_m"]
-        ok1 = h["0kg"] >= 20
-        ok2 = h["40kg"] <= 5 and (c0 - c40) >= 1.0
         probs = []
+        clean = {}
         for k in ("0kg", "20kg", "40kg"):
             x = r[k]
+            p0 = len(probs)
             if x["statics_infeasible_frames"]:
                 probs.append(f"{k}: {x['statics_infeasible_frames']} infeasible frames")
             if x["toe_drift_m"] > 0.002:
@@ -323,6 +323,12 @@ def matrix_markdown(rows: list[dict]) -> str:
                 probs.append(f"{k}: pelvis short {1000 * x['pelvis_error_m']:.0f} mm")
             if not x["com_in_polygon_all_frames"]:
                 probs.append(f"{k}: COM left polygon")
+            if x["max_bound_violation"] > 0.01:
+                probs.append(f"{k}: force bound violated by {100 * x['max_bound_violation']:.0f} %")
+            clean[k] = len(probs) == p0
+        # A result counts only when the run also met every invariant of the acceptance.
+        ok1 = h["0kg"] >= 20 and clean["0kg"]
+        ok2 = h["40kg"] <= 5 and (c0 - c40) >= 1.0 and clean["40kg"] and clean["0kg"]
         lines.append(f"| {r['variant']} | {h['0kg']:.1f} | {h['20kg']:.1f} | {h['40kg']:.1f} | "
                      f"{'—' if lift is None else f'{lift:.1f}'} | {c0:.1f} / {c40:.1f} | {'✓' if ok1 else '✗'} | "
                      f"{'✓' if ok2 else '✗'} | {'; '.join(probs) or '—'} |")
