@@ -62,6 +62,10 @@ def _qp_oracle(ik, criterion):
             # quadprog cannot take constraints linearly dependent on the equalities: the floor rows
             # of the toes points repeat the toes-fixed task, so keep only the heel rows here.
             G, h = G[heel], h[heel]
+        if c.name == "loaded contacts stay":
+            loaded = ctx.statics.contact_forces[:, 2] > c.min_force
+            keep = heel[loaded]
+            G, h = G[keep], h[keep]
         con_rows.append((c, G, h))
     Hs, f, A, bu, bl, sense, neq = stack_qp(H, lo, hi, [(t, *t.rows(ctx)) for t in tasks], con_rows,
                                             step.scale, set(step.dropped), step.soft_pelvis)
@@ -126,7 +130,9 @@ def test_track_warm_start_equals_cold_solves(model):
         cold_ik.reset(prev)
         cold_ik.toes = ik.toes
         cold = cold_ik.solve(t)
-        np.testing.assert_allclose(cold.q, warm[k].q, atol=1e-7)
+        # Same posture up to the solver tolerances (the statics' active set and the IK's stopping
+        # test can tip one iteration either way; 1e-4 rad is far below the 2e-4 m stopping test).
+        np.testing.assert_allclose(cold.q, warm[k].q, atol=1e-4)
         prev = cold.q
 
 

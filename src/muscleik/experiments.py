@@ -135,7 +135,8 @@ def summary(run: Run) -> dict:
         "formulation": {"ground": cfg.ground, "weight": cfg.weight, "pelvis": cfg.pelvis,
                         "pelvis_orientation": cfg.pelvis_orientation, "joint_limits": "on" if cfg.joint_limits else "off",
                         "lower_rows": cfg.lower_rows, "heel_pad": cfg.heel_pad,
-                        "heel_spring": cfg.heel_spring},
+                        "heel_spring": cfg.heel_spring,
+                        "complementarity": "on" if cfg.contact_complementarity else "off"},
         "depth_m": run.frames[-1].pelvis_drop if run.name == "squat" else run.frames[-1].pelvis_fwd,
     }
     if run.name == "pelvis-forward":
@@ -255,6 +256,7 @@ def write_outputs(runs: dict, out_dir: Path) -> dict:
 
 # ---------------------------------------------------------------------- the variant matrix
 MATRIX_AXES = {
+    "contact_complementarity": (True, False),
     "ground": ("contact", "prescribed"),
     "weight": ("newton", "normalised"),
     "pelvis": ("xyz", "height"),
@@ -299,11 +301,12 @@ def run_matrix(depth: float = 0.28, step: float = 0.01, variants=None, progress=
 
 def _variant_name(cfg: IKConfig) -> str:
     heel = "spring" if cfg.heel_spring > 0 else ("pad" if cfg.heel_pad > 0 else "rigid")
-    return f"{cfg.ground}/{cfg.weight}/{cfg.pelvis}/{heel}"
+    comp = "compl" if cfg.contact_complementarity else "free"
+    return f"{comp}/{cfg.ground}/{cfg.weight}/{cfg.pelvis}/{heel}"
 
 
 def matrix_markdown(rows: list[dict]) -> str:
-    lines = ["| variant (ground/weight/pelvis/heel) | heel rise 0 kg (mm) | 20 kg | 40 kg | ankle at heel-off 0 kg (deg) | "
+    lines = ["| variant (complementarity/ground/weight/pelvis/heel) | heel rise 0 kg (mm) | 20 kg | 40 kg | ankle at heel-off 0 kg (deg) | "
              "COM from heel 0 kg / 40 kg (cm) | (1) | (2) | problems |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:

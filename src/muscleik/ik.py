@@ -43,7 +43,7 @@ class IKConfig:
 
     criterion: str = "muscle"
     ground: str = "contact"
-    weight: str = "normalised"  # "newton" | "normalised"
+    weight: str = "newton"  # "newton" (the paper's Σ(Δf)² in N) | "normalised" (by max force)
     pelvis: str = "xyz"  # "xyz" | "height"
     pelvis_orientation: str = "free"  # "free" | "fixed"
     joint_limits: bool = True
@@ -55,6 +55,7 @@ class IKConfig:
     contact_tol: float = CONTACT_TOL
     heel_pad: float = 0.0  # m; > 0: compliant heel pad in the contact statics (see Statics)
     heel_spring: float = 0.0  # N/m; > 0 (with heel_pad): the pad is a preloaded spring (see Statics)
+    contact_complementarity: bool = True  # loaded foot points cannot lift within a step
 
     def __post_init__(self):
         checks = {"criterion": CRITERIA, "ground": ("contact", "prescribed"), "weight": ("newton", "normalised"),
@@ -198,6 +199,23 @@ class FloorContact:
         # 0.1 µm of slack: the toes points also sit in the toes-fixed equalities, and rounding in
         # their drift correction must not make the two contradict each other.
         return -ctx.st.J_contact[:, 2, :], np.maximum(z - floor, 0.0) + 1e-7
+
+
+class LoadedContactsStay:
+    """Contact complementarity within a step: a foot point that carries force in the current
+    statics (normal force > `min_force`) cannot leave the floor in this step (z + J_z Δθ ≤ z);
+    it may rise only once the statics no longer loads it. Option `contact_complementarity`."""
+
+    name = "loaded contacts stay"
+
+    def __init__(self, min_force: float = 1.0):
+        self.min_force = min_force
+
+    def rows(self, ctx: StepContext):
+        if ctx.statics is None or not ctx.statics.feasible:
+            return np.zeros((0, ctx.model.n)), np.zeros(0)
+        loaded = ctx.statics.contact_forces[:, 2] > self.min_force
+        return ctx.st.J_contact[loaded, 2, :], np.zeros(int(loaded.sum())) + 1e-7
 
 
 class SupportPolygon:
@@ -490,6 +508,8 @@ class IK:
         if self.config.criterion == "muscle":
             cons.append(MuscleBounds(lower=self.config.lower_rows == "hard"))
             cons.append(ContactForceBounds())
+            if self.config.contact_complementarity:
+                cons.append(LoadedContactsStay())
         return cons
 
     def context(self, q: np.ndarray) -> StepContext:

@@ -15,12 +15,16 @@ def register(sub) -> None:
     p.add_argument("--step", type=float, default=0.01, help="pelvis travel per frame, m")
     p.add_argument("--criterion", choices=("muscle", "min_norm", "weighted"), default="muscle")
     p.add_argument("--ground", choices=("contact", "prescribed"), default="contact")
-    p.add_argument("--weight", choices=("newton", "normalised"), default="normalised")
+    p.add_argument("--weight", choices=("newton", "normalised"), default="newton")
     p.add_argument("--pelvis", choices=("xyz", "height"), default="xyz")
     p.add_argument("--pelvis-orientation", choices=("free", "fixed"), default="free")
     p.add_argument("--joint-limits", choices=("on", "off"), default="on")
     p.add_argument("--lower-rows", choices=("hard", "off"), default="hard", help="the f ≥ f_min force-bound rows")
     p.add_argument("--heel-pad", type=float, default=0.0, metavar="M", help="compliant heel pad thickness, m (0 = rigid)")
+    p.add_argument("--heel-spring", type=float, default=0.0, metavar="N/M",
+                   help="with --heel-pad: the pad is a preloaded spring of this stiffness (0 = force-capacity pad)")
+    p.add_argument("--complementarity", choices=("on", "off"), default="on",
+                   help="a foot point carrying force cannot leave the floor within one IK step")
     p.add_argument("--out", type=Path, default=Path("out/experiments"), help="output directory")
     p.add_argument("--no-compare", action="store_true", help="skip the min_norm run beside it")
     p.add_argument("--json", action="store_true", help="print the JSON summary to stdout")
@@ -45,7 +49,8 @@ def cmd_experiment(args) -> int:
         load = Load.parse(args.load) if args.load else None
         cfg = IKConfig(criterion=args.criterion, ground=args.ground, weight=args.weight, pelvis=args.pelvis,
                        pelvis_orientation=args.pelvis_orientation, joint_limits=args.joint_limits == "on",
-                       lower_rows=args.lower_rows, heel_pad=args.heel_pad)
+                       lower_rows=args.lower_rows, heel_pad=args.heel_pad, heel_spring=args.heel_spring,
+                       contact_complementarity=args.complementarity == "on")
         depth = args.depth if args.depth is not None else (0.28 if args.name == "squat" else 0.10)
         kw = dict(depth=depth, step=args.step, load_kg=load.mass if load else 0.0,
                   load_segment=load.segment if load else "chest")
