@@ -49,6 +49,31 @@ class FaultSpec:
         return cls(kind, actuator_id, at_s, values)
 
 
+def parse_ids(text: str, max_id: int = 252) -> list[int]:
+    """Actuator IDs from "1-12" or "1,3,5-7" -> [1, 3, 5, 6, 7] (sorted, distinct, 0..max_id)."""
+    ids: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                if a > b:
+                    raise ValueError(f"id range {part!r}: start > end")
+                ids.extend(range(a, b + 1))
+            else:
+                ids.append(int(part))
+        except ValueError as e:
+            raise ValueError(f"ids {text!r}: {e}") from None
+    if not ids or len(set(ids)) != len(ids):
+        raise ValueError(f"ids {text!r}: need distinct IDs")
+    bad = [i for i in ids if not 0 <= i <= max_id]
+    if bad:
+        raise ValueError(f"IDs out of range 0..{max_id}: {sorted(bad)}")
+    return sorted(ids)
+
+
 class Twin(Protocol):
     bus_params: dict
 

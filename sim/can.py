@@ -335,29 +335,19 @@ def start_twin(actuators: Sequence[ActuatorSpec | int], faults: Iterable[FaultSp
 
 
 # --------------------------------------------------------------------------- CLI
-def parse_ids(text: str) -> list[int]:
-    """"1-12" or "1,2,5-7" -> [1, 2, 5, 6, 7]."""
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        if "-" in part:
-            a, b = part.split("-", 1)
-            lo, hi = int(a), int(b)
-            if lo > hi:
-                raise argparse.ArgumentTypeError(f"id range {part!r}: start > end")
-            out.extend(range(lo, hi + 1))
-        else:
-            out.append(int(part))
-    if not out or len(set(out)) != len(out):
-        raise argparse.ArgumentTypeError(f"ids {text!r}: need distinct IDs")
-    return out
+def _cli_ids(text: str) -> list[int]:
+    """`--ids` for argparse: CAN IDs are 11-bit."""
+    from muscleik.sim import parse_ids
+
+    try:
+        return parse_ids(text, max_id=0x7FF)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `muscleik sim-bus can`."""
-    parser.add_argument("--ids", type=parse_ids, default=parse_ids("1-12"), help="motor IDs, e.g. 1-12 or 1,3,5")
+    parser.add_argument("--ids", type=_cli_ids, default=_cli_ids("1-12"), help="motor IDs, e.g. 1-12 or 1,3,5")
     parser.add_argument("--channel", default=None,
                         help="channel: a multicast group for udp_multicast (default the python-can IPv6 group), "
                              "an interface name for socketcan (e.g. vcan0)")

@@ -771,18 +771,7 @@ def start_twin(actuators: Sequence, faults: Sequence[FaultSpec | str] = (), *, m
 
 
 def parse_ids(text: str) -> list[int]:
-    """"1-12", "1,3,5-7" -> sorted IDs."""
-    ids: set[int] = set()
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        if "-" in part:
-            a, b = part.split("-", 1)
-            ids.update(range(int(a), int(b) + 1))
-        else:
-            ids.add(int(part))
-    bad = [i for i in ids if not 0 <= i <= P.MAX_ID]
-    if bad:
-        raise ValueError(f"IDs out of range 0..{P.MAX_ID}: {sorted(bad)}")
-    return sorted(ids)
+    """"1-12", "1,3,5-7" -> sorted Dynamixel IDs (0..252)."""
+    from muscleik.sim import parse_ids as _parse
+
+    return _parse(text, max_id=P.MAX_ID)

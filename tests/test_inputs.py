@@ -304,3 +304,15 @@ def test_gamepad_mapping_file(tmp_path):
     p.write_text("bounds: {z: [0.1, -0.1]}\n")
     with pytest.raises(ConfigError, match=rf"^{p}: bounds.z: min > max"):
         load_gamepad_mapping(p)
+
+
+def test_parse_ids_shared_by_the_simulated_buses():
+    import pytest
+
+    from muscleik.sim import parse_ids
+
+    assert parse_ids("1-3,7") == [1, 2, 3, 7]
+    assert parse_ids(" 5 , 2 ") == [2, 5]
+    for bad in ("3-1", "1,1", "", "x", "300"):
+        with pytest.raises(ValueError):
+            parse_ids(bad)
