@@ -345,7 +345,7 @@ MATRIX_END = "<!-- squat-matrix:end -->"
 def update_experiments_doc(doc: Path, table: str, note: str = "") -> None:
     """Replace the generated table between the markers of docs/experiments.md (append if absent)."""
     text = doc.read_text() if doc.exists() else "# Experiments\n"
-    block = f"{MATRIX_BEGIN}\n{note}\n{table}\n{MATRIX_END}"
+    block = f"{MATRIX_BEGIN}\n{note}\n\n{table}\n{MATRIX_END}"
     if MATRIX_BEGIN in text and MATRIX_END in text:
         a = text.index(MATRIX_BEGIN)
         b = text.index(MATRIX_END) + len(MATRIX_END)
