@@ -26,6 +26,8 @@ from muscleik.retarget.mapping import (Mapping, MapError, build_frames, default_
 from muscleik.retarget.readers import Clip, MocapError, read_clip
 
 FLOOR_PERCENTILE = 5.0
+STANCE_BAND_M = 0.01  # frames whose lowest foot point is this close to the lowest: stance, for the floor
+OFF_TARGET_M = 1e-3  # a frame whose pelvis or toes miss their target by more is "off target"
 SEGMENT_TOLERANCE = 0.3  # a segment's length off the common scale by more than this: mislabelled
 
 
@@ -148,7 +150,10 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
     H = _rotz(-math.atan2(x0[1], x0[0]))
     foot_names = sorted({n for f in mapping.feet.values() for n in (f.heel, f.toe)})
     low_c = np.min([pts[n][:, 2] for n in foot_names], axis=0)
-    floor_c = float(np.percentile(low_c[good] if good.any() else low_c, FLOOR_PERCENTILE))
+    lows = low_c[good] if good.any() else low_c
+    floor_c = float(np.percentile(lows, FLOOR_PERCENTILE))
+    stance = lows[lows < floor_c + STANCE_BAND_M]
+    floor_c = float(np.median(stance))  # the lowest point's typical height in stance, not its outliers
     floor_m = float(min(L[n][2] for n in foot_names))
     Om, Rm = build_frames(mapping.pelvis, L, {j: np.eye(3) for j in rots}, up)
     c_from = np.array([O0[0, 0], O0[0, 1], floor_c])
@@ -168,7 +173,13 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
     toes, frames_c = {}, {"pelvis": None}
     for side in SIDES:
         pos, mat, Rc = transfer(mapping.feet[side].frame, f"toes_{side}")
-        pos[:, 2] = np.maximum(pos[:, 2], st.body_pos[f"toes_{side}"][2])  # never below the floor
+        # the IK keeps every foot point above the floor and the toes pose exact: a toes target
+        # that would put a toes contact point below z = 0 is raised, or the step is infeasible
+        tid = model.m.body(f"toes_{side}").id
+        local = np.array([c.local for c in model.contacts if c.body == tid])
+        if len(local):
+            low = np.min(np.einsum("tij,kj->tki", mat, local)[:, :, 2], axis=1) + pos[:, 2]
+            pos[:, 2] += np.maximum(0.0, -low)
         toes[side] = (pos, mat)
         frames_c[f"foot_{side}"] = Rc
     soft = {}
@@ -248,7 +259,9 @@ class RetargetResult:
             "pelvis_rmse_m": rms(e["pelvis_m"]), "pelvis_rot_rmse_rad": rms(e["pelvis_rad"]),
             "foot_rmse_m": rms(feet), "frames_flagged": int(p.flagged.sum()),
             "frames_filled": int(p.filled.sum()),
-            "frames_not_ok": int(sum(s != "ok" for s in self.status)),
+            "frames_not_ok": int(sum(s != "ok" for s in self.status)),  # IK status, even if on target
+            "frames_off_target": int(np.sum((e["pelvis_m"] > OFF_TARGET_M)
+                                            | (np.maximum(e["toes_r_m"], e["toes_l_m"]) > OFF_TARGET_M))),
             "statics_infeasible": int((~self.feasible).sum()),
             "unit_scale": p.unit_scale, "size_scale": p.size_scale,
             "stance_fraction": {s: float(p.contact[s].mean()) for s in SIDES},
