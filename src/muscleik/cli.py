@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "muscleik.commands.demo",  # demo
     "muscleik.commands.rig",  # run, calibrate
     "muscleik.commands.bus",  # scan, sim-bus
+    "muscleik.commands.retarget",  # retarget (and the mocap: input)
 ]
 
 
