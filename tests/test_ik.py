@@ -189,3 +189,13 @@ def test_goal_with_pelvis_pose_and_segment_targets_is_met(model, stand):
     assert np.linalg.norm(got.body_pos["calcn_r"] - st.body_pos["calcn_r"]) < 1e-3
     with pytest.raises(Exception, match="unknown segment"):
         ik.solve(Goal(st.body_pos["pelvis"], segments={"wing": (np.zeros(3), None)}))
+
+
+def test_complementarity_keeps_loaded_heels_on_the_floor(model):
+    ik = IK(model, IKConfig(contact_complementarity=True))
+    ctx = ik.context(ik.q)
+    heel = [i for i, c in enumerate(model.contacts) if c.kind == "heel"]
+    assert (ctx.statics.contact_forces[heel, 2] > 1.0).all()  # standing: the heels carry force
+    step = solve_step(ctx, ik.tasks_for(ik.pelvis0 + np.array([0, 0, -0.005])), ik.constraints())
+    dz = ctx.st.J_contact[heel, 2, :] @ step.dtheta
+    assert (dz <= 1e-6).all()

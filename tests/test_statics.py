@@ -85,9 +85,11 @@ def test_no_ground_contact_is_infeasible_at_the_base(model, stand):
     assert "root_z" in [n for n, _ in r.infeasible_dofs]
 
 
-@pytest.mark.parametrize("ground", ["contact", "prescribed"])
-def test_sensitivity_matches_central_differences(model, squat, ground):
-    s = Statics(model, ground)
+@pytest.mark.parametrize("ground,heel", [("contact", {}), ("prescribed", {}),
+                                         ("contact", {"heel_pad": 0.005, "pad_stiffness": 2e4}),
+                                         ("contact", {"heel_pad": 0.005, "heel_spring": 2.2e4})])
+def test_sensitivity_matches_central_differences(model, squat, ground, heel):
+    s = Statics(model, ground, **heel)
     st = model.evaluate(squat)
     r = s.solve(st)
     assert r.feasible
@@ -119,6 +121,27 @@ def test_warm_start_gives_the_same_solution(model, stand):
         cold = Statics(model).solve(st, warm=False)
         if warm.feasible:
             np.testing.assert_allclose(warm.forces, cold.forces, atol=1e-6)
+
+
+def test_sensitivity_grouping_matches_one_coordinate_at_a_time(model, squat):
+    s = Statics(model)
+    assert s._groups_ok  # both legs are perturbed together in one model evaluation
+    st = model.evaluate(squat)
+    r = s.solve(st)
+    grouped = s.sensitivity(squat, r, st)
+    s._groups_ok = False
+    single = s.sensitivity(squat, r, st)
+    np.testing.assert_allclose(grouped, single, atol=1e-6 * np.abs(single).max())
+
+
+def test_heel_spring_force_follows_the_heel_height(model, squat):
+    s = Statics(model, heel_pad=0.005, heel_spring=2.2e4)
+    st = model.evaluate(squat)
+    r = s.solve(st)
+    assert r.feasible, r.status
+    heel = [i for i, c in enumerate(model.contacts) if c.kind == "heel"]
+    np.testing.assert_allclose(r.contact_forces[heel, 2], 2.2e4 * (0.005 - st.contact_pos[heel, 2]), rtol=1e-9)
+    assert sum(r.grf_vertical(model).values()) == pytest.approx(st.total_mass * GRAVITY, rel=5e-3)
 
 
 def test_unknown_ground_model(model):

@@ -148,6 +148,7 @@ class Model:
         self._jac = np.zeros((3, self.m.nv))
         self._jacr = np.zeros((3, self.m.nv))
         self._moment = np.zeros((self.m.nu, self.m.nv))
+        self._nan_muscles = np.full(len(self.muscle_ids), np.nan)
 
     # ------------------------------------------------------------------ setup
     def _setup_coordinates(self) -> None:
@@ -399,8 +400,12 @@ class Model:
         return q
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self, q: np.ndarray, bodies: Sequence[str] = ()) -> State:
-        """All model quantities at posture q (see `State`). `bodies`: also their poses/Jacobians."""
+    def evaluate(self, q: np.ndarray, bodies: Sequence[str] = (), *, bounds: bool = True) -> State:
+        """All model quantities at posture q (see `State`). `bodies`: also their poses/Jacobians.
+
+        `bounds=False` skips the muscle force bounds (left as NaN): the finite differences of
+        the sensitivity need only the geometry, the bounds' derivatives are analytic.
+        """
         q = self.check_posture(q)
         m, d = self.m, self.d
         qpos = self.full_qpos(q)
@@ -414,7 +419,10 @@ class Model:
         length = d.actuator_length[mi].copy()
         mujoco.mju_sparse2dense(self._moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
         B = -(self._moment[mi] @ G).T
-        f_min, f_max, dmin, dmax = force_bounds(self.muscle, length)
+        if bounds:
+            f_min, f_max, dmin, dmax = force_bounds(self.muscle, length)
+        else:
+            f_min = f_max = dmin = dmax = self._nan_muscles
         root = 1 if m.nbody > 1 else 0
         mujoco.mj_jacSubtreeCom(m, d, self._jac, root)
         Jc = self._jac @ G
@@ -440,18 +448,16 @@ class Model:
             for j, bid in enumerate(self._contact_bodies):
                 mujoco.mj_jacBody(m, d, self._jac, self._jacr, bid)
                 Jb[j, :3], Jb[j, 3:] = self._jac, self._jacr
-            xpos = d.xpos[self._contact_body]
             xmat = d.xmat[self._contact_body].reshape(-1, 3, 3)
-            r = np.einsum("kij,kj->ki", xmat, self._contact_local)
-            cpos = xpos + r
-            JbG = Jb @ G
-            Jp = JbG[self._contact_slot, :3]
-            w = JbG[self._contact_slot, 3:]
-            rx, ry, rz = r[:, 0:1], r[:, 1:2], r[:, 2:3]
-            # ω × r written out: np.cross is several times slower on these small arrays.
-            Jcon = np.stack([Jp[:, 0] + w[:, 1] * rz - w[:, 2] * ry,
-                             Jp[:, 1] + w[:, 2] * rx - w[:, 0] * rz,
-                             Jp[:, 2] + w[:, 0] * ry - w[:, 1] * rx], axis=1)
+            r = (xmat @ self._contact_local[:, :, None])[:, :, 0]
+            cpos = d.xpos[self._contact_body] + r
+            JbG = (Jb @ G)[self._contact_slot]  # (k, 6, n)
+            # v = v_body + ω × r for every point at once: [r]ᵀ× applied to the angular rows.
+            S = np.zeros((len(r), 3, 3))
+            S[:, 0, 1], S[:, 0, 2] = r[:, 2], -r[:, 1]
+            S[:, 1, 0], S[:, 1, 2] = -r[:, 2], r[:, 0]
+            S[:, 2, 0], S[:, 2, 1] = r[:, 1], -r[:, 0]
+            Jcon = JbG[:, :3] + S @ JbG[:, 3:]
         else:
             cpos = np.zeros((0, 3))
             Jcon = np.zeros((0, 3, self.n))

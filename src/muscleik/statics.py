@@ -387,16 +387,16 @@ class Statics:
         assert len(rows) == nrows
         return cols, rows
 
-    def _root_gravity_derivative(self, st: State, c: int) -> np.ndarray:
-        """∂/∂θ_c of the root-rotation rows of −τ_gravity, for a joint coordinate θ_c.
+    def _root_gravity_derivative(self, st: State) -> np.ndarray:
+        """(3, n): ∂/∂θ of the root-rotation rows of −τ_gravity, for the joint coordinates.
 
         Those rows are Rᵀ((c_com − p_root) × M g) (free-joint rotations are local): with the root
-        fixed only the COM moves, so the derivative is −Rᵀ(M ∂c_com/∂θ_c × g).
+        fixed only the COM moves, so the derivative is −Rᵀ(M ∂c_com/∂θ × g).
         """
         R = np.zeros(9)
         mujoco.mju_quat2Mat(R, st.qpos[3:7])
         g = np.array([0.0, 0.0, -GRAVITY])
-        return -(R.reshape(3, 3).T @ np.cross(st.total_mass * st.J_com[:, c], g))
+        return -(R.reshape(3, 3).T @ np.cross(st.total_mass * st.J_com.T, g).T)
 
     def sensitivity(self, q: np.ndarray, res: StaticsResult, st: State | None = None, *,
                     step: float = 1e-6, coords: np.ndarray | None = None, full: bool = False):
@@ -446,18 +446,23 @@ class Statics:
         rhs = np.zeros((nf + ne, len(coords)))
         dxX = np.zeros((int(fixed.sum()), len(coords)))
         branch_cols, branch_rows = self._column_branches(mask, act, nx, nm, A.shape[0])
+        root_grav = self._root_gravity_derivative(st) if branch_cols is not None else None
         for group in self._perturbation_groups(coords):
             e = np.zeros(m.n)
             e[list(group)] = step
-            stp = m.evaluate(m.integrate(q, e))
-            A2, b2, lo2, up2, _, _ = self.problem(stp, mask)
+            stp = m.evaluate(m.integrate(q, e), bounds=False)
+            A2, b2, _, _, _, _ = self.problem(stp, mask)
             C2, d2 = self._ineq(stp, mask, nx, nm)
             A2 = np.vstack([A2, C2[act]])
             b2 = np.concatenate([b2, d2[act]])
             dA_all = (A2 - A) / step
             db_all = (b2 - b) / step
-            with np.errstate(invalid="ignore"):
-                dbound_all = np.where(at_lower, lo2 - lower, up2 - upper) / step
+            # Bounds move with the muscle lengths: ∂f_bound/∂θ = f_bound'(L)·∂L/∂θ = −f_bound'(L)·Bᵀ
+            # (analytic; the contact weights' bounds 0 and ∞ do not move).
+            e_dir = e / step
+            dL = -(st.B.T @ e_dir)
+            dbound_all = np.zeros(nx)
+            dbound_all[:nm] = np.where(at_lower[:nm], st.df_min_dL, st.df_max_dL) * dL
             for c in group:
                 j = col[c]
                 if len(group) == 1:
@@ -469,7 +474,7 @@ class Statics:
                     dA = np.where(cm[None, :], dA_all, 0.0)
                     dbound = np.where(cm, dbound_all, 0.0)
                     db = np.where(branch_rows == br, db_all, 0.0)
-                    db[3:6] = self._root_gravity_derivative(st, c)
+                    db[3:6] = root_grav[:, c]
                 dxX[:, j] = dbound[fixed]
                 rhs[:nf, j] = -(dA[:, free].T @ nu)
                 rhs[nf:, j] = db - dA @ x - A[:, fixed] @ dxX[:, j]
