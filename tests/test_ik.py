@@ -62,10 +62,6 @@ def _qp_oracle(ik, criterion):
             # quadprog cannot take constraints linearly dependent on the equalities: the floor rows
             # of the toes points repeat the toes-fixed task, so keep only the heel rows here.
             G, h = G[heel], h[heel]
-        if c.name == "loaded contacts stay":
-            loaded = ctx.statics.contact_forces[:, 2] > c.min_force
-            keep = heel[loaded]
-            G, h = G[keep], h[keep]
         con_rows.append((c, G, h))
     Hs, f, A, bu, bl, sense, neq = stack_qp(H, lo, hi, [(t, *t.rows(ctx)) for t in tasks], con_rows,
                                             step.scale, set(step.dropped), step.soft_pelvis)
@@ -199,3 +195,20 @@ def test_complementarity_keeps_loaded_heels_on_the_floor(model):
     step = solve_step(ctx, ik.tasks_for(ik.pelvis0 + np.array([0, 0, -0.005])), ik.constraints())
     dz = ctx.st.J_contact[heel, 2, :] @ step.dtheta
     assert (dz <= 1e-6).all()
+
+
+def test_loop_solver_follows_feet_and_pelvis_orientation_targets(model):
+    solver = make_loop_solver("min_norm", model=model)
+    solver.reset()
+    toes_r = solver.ik.toes["r"][0]
+    goal = Targets(pelvis_offset=np.array([0.0, 0.0, -0.01]), pelvis_rpy=np.array([0.0, 0.0, 0.03]),
+                   feet={"right": toes_r + np.array([0.0, 0.0, 0.0])})
+    for _ in range(20):
+        r = solver.step(goal)
+    st = model.evaluate(solver.ik.q, bodies=("pelvis", "toes_r"))
+    assert np.linalg.norm(st.body_pos["toes_r"] - toes_r) < 1e-3
+    yaw = np.arctan2(st.body_mat["pelvis"][1, 0], st.body_mat["pelvis"][0, 0]) - np.arctan2(
+        solver.ik.pelvis_mat0[1, 0], solver.ik.pelvis_mat0[0, 0])
+    assert yaw == pytest.approx(0.03, abs=2e-3), r.status
+    bad = solver.step(Targets(feet={"right": np.array([np.nan, 0, 0])}))
+    assert "invalid" in bad.status

@@ -214,7 +214,9 @@ class LoadedContactsStay:
     def rows(self, ctx: StepContext):
         if ctx.statics is None or not ctx.statics.feasible:
             return np.zeros((0, ctx.model.n)), np.zeros(0)
-        loaded = ctx.statics.contact_forces[:, 2] > self.min_force
+        # Heel points only: the toes' points sit on the toes segment, which the tasks place.
+        heel = np.array([c.kind == "heel" for c in ctx.model.contacts])
+        loaded = heel & (ctx.statics.contact_forces[:, 2] > self.min_force)
         return ctx.st.J_contact[loaded, 2, :], np.zeros(int(loaded.sum())) + 1e-7
 
 
@@ -572,9 +574,11 @@ class IK:
         st = self.model.evaluate(self.q, bodies=self._bodies())
         res = self.statics.solve(st, self.statics.contact_mask(st, self.config.contact_tol))
         perr = task.error(st)
+        drift = max(t.error(st) for t in feet_tasks)
         if perr > 1e-3 and "not met" not in status:
             status = f"pelvis task not met ({perr * 1000:.1f} mm short)"
-        drift = max(t.error(st) for t in feet_tasks)
+        elif perr <= 1e-3 and drift <= 1e-3 and status in ("no feasible step", "pelvis step reduced"):
+            status = "ok"  # the targets were reached; the last step had nothing feasible left to do
         return IKState(self.q.copy(), status, it, perr, drift, res, st, times)
 
     def _drift(self, st: State) -> float:
@@ -604,19 +608,49 @@ class LoopSolver:
         self.ik.reset()
         return SolveResult(self.model.joint_angles(self.ik.q))
 
+    def _pelvis_mat(self, rpy):
+        """Pelvis orientation target: roll/pitch/yaw relative to the start posture's pelvis."""
+        if rpy is None:
+            return None
+        return _rpy_to_mat(np.asarray(rpy, float)) @ self.ik.pelvis_mat0
+
+    def _feet(self, feet):
+        """Toes targets from `Targets.feet` ({"left"|"right": world position}); orientation kept."""
+        if not feet:
+            return None
+        out = {}
+        for name, pos in feet.items():
+            side = {"left": "l", "right": "r"}.get(name)
+            if side is None:
+                raise ValueError(f"unknown foot {name!r}: use 'left' or 'right'")
+            out[side] = (np.asarray(pos, float), self.ik.toes[side][1])
+        return out
+
     def step(self, targets: Targets) -> SolveResult:
         t0 = time.perf_counter()
         off = np.asarray(targets.pelvis_offset, float)
         if off.shape != (3,) or np.isinf(off).any() or np.isnan(off).all():
             return SolveResult(self.model.joint_angles(self.ik.q), "invalid target (NaN/inf)", 0.0)
         target = self.ik.pelvis0 + np.where(np.isnan(off), np.nan, off)
+        goal = Goal(target, self._pelvis_mat(targets.pelvis_rpy), self._feet(targets.feet))
+        if not goal.is_valid():
+            return SolveResult(self.model.joint_angles(self.ik.q), "invalid target (NaN/inf)", 0.0)
         status = "ok"
         for _ in range(self.steps):
-            q, sr, _ = self.ik.step(target)
+            q, sr, _ = self.ik.step(goal)
             if np.isfinite(q).all():
                 self.ik.q = q
             status = sr.status
         return SolveResult(self.model.joint_angles(self.ik.q), status, (time.perf_counter() - t0) * 1e3)
+
+
+def _rpy_to_mat(rpy) -> np.ndarray:
+    """Rotation matrix of roll/pitch/yaw (rad) about the world x, y, z axes (R = Rz·Ry·Rx)."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
 
 
 def make_loop_solver(criterion: str = "muscle", rate_hz: float = 200, **cfg) -> LoopSolver:

@@ -16,6 +16,8 @@ playback): `factory(argument: str, **options) -> TargetSource`.
 
 from __future__ import annotations
 
+import importlib
+
 import json
 import math
 import socket
@@ -45,6 +47,8 @@ class TargetSource(Protocol):
 
 
 _FACTORIES: dict[str, Callable[..., TargetSource]] = {}
+# Sources living in higher-level modules, imported on first use (mocap needs the retargeting).
+_LAZY = {"mocap": "muscleik.retarget.source"}
 
 
 def register_input(prefix: str, factory: Callable[..., TargetSource]) -> None:
@@ -53,12 +57,14 @@ def register_input(prefix: str, factory: Callable[..., TargetSource]) -> None:
 
 
 def available_inputs() -> list[str]:
-    return sorted(_FACTORIES)
+    return sorted(set(_FACTORIES) | set(_LAZY))
 
 
 def open_input(spec: str, **options) -> TargetSource:
     """Open the input source named by `spec` (see module docstring)."""
     prefix, _, arg = spec.partition(":")
+    if prefix in _LAZY and prefix not in _FACTORIES:
+        importlib.import_module(_LAZY[prefix])  # registers itself on import
     try:
         factory = _FACTORIES[prefix]
     except KeyError:

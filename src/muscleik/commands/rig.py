@@ -97,7 +97,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"error: muscleik run: {e}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        source = open_input(args.input)
+        source = open_input(args.input, **({"speed": args.speed} if args.speed else {}))
     except (ValueError, ConfigError, RuntimeError, OSError) as e:
         print(f"error: --input {args.input}: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -220,6 +220,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--input", required=True,
                    help="trajectory:NAME|PATH, gamepad[:/dev/input/eventN], udp[:PORT]")
     p.add_argument("--duration", type=float, help="seconds to run (default: until the input finishes)")
+    p.add_argument("--speed", type=float, default=None, help="playback speed of trajectory/mocap inputs (1 = real time)")
     p.add_argument("--rate", type=float, help="loop rate in Hz (default: the rig's)")
     p.add_argument("--record", help="CSV file: every tick's targets, posture, commands and measured state")
     p.add_argument("--sim-fault", action="append", default=[], metavar="SPEC",
