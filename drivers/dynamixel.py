@@ -452,7 +452,12 @@ class DynamixelBus(Bus):
     def _diagnose(self, result: int) -> None:
         """After a failed group read, ask each servo alone and raise the error of the first that fails."""
         failures: list[BusError] = []
+        # The rest of the failed group reply may still be arriving: let the line go quiet and
+        # drop what is buffered, or a late byte would be read as the next servo's answer.
+        time.sleep(0.003)
+        self._port.clearPort()
         for aid in self.ids:
+            self._port.clearPort()
             value, res, error = self._ph.read1ByteTxRx(self._port, aid, ADDR_HW_ERROR)
             try:
                 self._check(aid, res, error, "sync read", alert_ok=True)
