@@ -125,3 +125,20 @@ def test_bad_input_gives_clear_errors(model, stand):
         Load.parse("chest40")
     with pytest.raises(ModelError, match="does not exist"):
         Model("no/such/model.xml")
+
+
+def test_trunk_variant_adds_a_lumbar_joint_held_by_two_muscles():
+    from muscleik.model import TRUNK_JOINT
+    from muscleik.statics import Statics
+
+    m = Model(trunk=True)
+    assert TRUNK_JOINT in m.joint_names and m.n == 21
+    assert m.muscle_names[-2:] == ("trunk_extensor", "trunk_flexor")
+    q = m.standing_posture()
+    k = m.nq_root + m.index[TRUNK_JOINT] - m.n_root
+    q[k] = 0.3  # lean forward: the extensor must hold the trunk
+    st = m.evaluate(q)
+    np.testing.assert_allclose(st.B[m.index[TRUNK_JOINT], -2:], [-0.05, 0.08], atol=1e-12)
+    r = Statics(m).solve(st)
+    assert r.feasible
+    assert r.forces[-2] > 100.0 and r.forces[-1] < r.forces[-2]

@@ -63,7 +63,7 @@ def _polygon_contains(points_xy: np.ndarray, p: np.ndarray, tol: float = 1e-6) -
 
 def run_experiment(name: str = "squat", *, depth: float = 0.28, step: float = 0.01, load_kg: float = 0.0,
                    load_segment: str = "chest", config: IKConfig = IKConfig(), progress=None,
-                   model: Model | None = None) -> Run:
+                   model: Model | None = None, trunk: bool = False) -> Run:
     """Run `squat` (pelvis down by `depth`) or `pelvis-forward` (pelvis forward by `depth`)."""
     if name not in ("squat", "pelvis-forward"):
         raise ValueError(f"unknown experiment {name!r}; known: squat, pelvis-forward, squat-matrix")
@@ -71,7 +71,7 @@ def run_experiment(name: str = "squat", *, depth: float = 0.28, step: float = 0.
         raise ValueError(f"depth must be in (0, 0.6] m and step in (0, depth]; got depth={depth}, step={step}")
     loads = [Load(load_segment, load_kg)] if load_kg else []
     if model is None:
-        model = Model(loads=loads, joint_limits=config.joint_limits)
+        model = Model(loads=loads, joint_limits=config.joint_limits, trunk=trunk)
     else:
         model.set_loads(loads)
     ik = IK(model, config)
@@ -136,7 +136,8 @@ def summary(run: Run) -> dict:
                         "pelvis_orientation": cfg.pelvis_orientation, "joint_limits": "on" if cfg.joint_limits else "off",
                         "lower_rows": cfg.lower_rows, "heel_pad": cfg.heel_pad,
                         "heel_spring": cfg.heel_spring,
-                        "complementarity": "on" if cfg.contact_complementarity else "off"},
+                        "complementarity": "on" if cfg.contact_complementarity else "off",
+                        "trunk_joint": m.source.endswith("+trunk")},
         "depth_m": run.frames[-1].pelvis_drop if run.name == "squat" else run.frames[-1].pelvis_fwd,
     }
     if run.name == "pelvis-forward":

@@ -121,13 +121,13 @@ class Model:
     """
 
     def __init__(self, path: str | Path | None = None, *, joint_limits: bool = True,
-                 loads: Sequence[Load] = (), mjmodel: mujoco.MjModel | None = None):
+                 loads: Sequence[Load] = (), mjmodel: mujoco.MjModel | None = None, trunk: bool = False):
         if mjmodel is not None:
             self.m = mjmodel
             self.source = "custom"
         elif path is None or str(path) == DEFAULT_MODEL:
-            self.m = _load_default()
-            self.source = DEFAULT_MODEL
+            self.m = _load_default(trunk)
+            self.source = DEFAULT_MODEL + ("+trunk" if trunk else "")
         else:
             p = Path(path)
             if not p.exists():
@@ -552,14 +552,42 @@ class Model:
 _DEFAULT_CACHE: dict[str, mujoco.MjModel] = {}
 
 
-def _load_default() -> mujoco.MjModel:
+# A lumbar joint for the default model (`Model(trunk=True)`): MyoLeg's torso is rigid with the
+# pelvis, so a chest load cannot lean back on its own. The hinge sits at the sacrum origin (the
+# pelvis origin), flexion forward positive; two lumped trunk muscles on fixed tendons drive it:
+# an extensor (erector spinae, 5 cm moment arm) and a flexor (rectus abdominis and obliques, 8 cm).
+# Peak forces give ≈ 150 N·m extension and ≈ 120 N·m flexion, in the range reported for adults.
+TRUNK_JOINT = "lumbar_flexion"
+TRUNK_RANGE = (-0.5, 1.0)  # rad
+TRUNK_MUSCLES = (("trunk_extensor", 0.05, 3000.0), ("trunk_flexor", -0.08, 1500.0))  # name, m/rad, N
+
+
+def _add_trunk(spec) -> None:
+    body = spec.body("sacrum")
+    body.add_joint(name=TRUNK_JOINT, type=mujoco.mjtJoint.mjJNT_HINGE, axis=[1.0, 0.0, 0.0],
+                   range=list(TRUNK_RANGE), limited=mujoco.mjtLimited.mjLIMITED_TRUE)
+    for name, coef, force in TRUNK_MUSCLES:
+        t = spec.add_tendon(name=f"{name}_path")
+        t.wrap_joint(TRUNK_JOINT, coef)
+        a = spec.add_actuator(name=name, trntype=mujoco.mjtTrn.mjTRN_TENDON, target=f"{name}_path")
+        a.set_to_muscle(timeconst=[0.01, 0.04], tausmooth=0.0, range=[0.75, 1.05], force=force, scale=200.0,
+                        lmin=0.5, lmax=1.6, vmax=1.5, fpmax=1.3, fvmax=1.2)
+        lo, hi = sorted((coef * TRUNK_RANGE[0], coef * TRUNK_RANGE[1]))
+        a.lengthrange = [lo, hi]
+
+
+def _load_default(trunk: bool = False) -> mujoco.MjModel:
     """Compile myo-sim's `myolegs` once per process; later loads get an independent copy."""
-    if "model" not in _DEFAULT_CACHE:
+    key = "trunk" if trunk else "model"
+    if key not in _DEFAULT_CACHE:
         try:
             from myo_sim.build.compose import build_spec
         except ImportError as e:  # pragma: no cover - dependency of the package
             raise ModelError("the embedded model needs the `myo-sim` package (pip install myo-sim)") from e
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            _DEFAULT_CACHE["model"] = build_spec(DEFAULT_MODEL).compile()
-    return copy.deepcopy(_DEFAULT_CACHE["model"])
+            spec = build_spec(DEFAULT_MODEL)
+            if trunk:
+                _add_trunk(spec)
+            _DEFAULT_CACHE[key] = spec.compile()
+    return copy.deepcopy(_DEFAULT_CACHE[key])

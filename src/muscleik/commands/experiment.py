@@ -25,6 +25,8 @@ def register(sub) -> None:
                    help="with --heel-pad: the pad is a preloaded spring of this stiffness (0 = force-capacity pad)")
     p.add_argument("--complementarity", choices=("on", "off"), default="on",
                    help="a foot point carrying force cannot leave the floor within one IK step")
+    p.add_argument("--trunk", action="store_true",
+                   help="add a lumbar joint with two lumped trunk muscles (the torso can lean on its own)")
     p.add_argument("--out", type=Path, default=Path("out/experiments"), help="output directory")
     p.add_argument("--no-compare", action="store_true", help="skip the min_norm run beside it")
     p.add_argument("--json", action="store_true", help="print the JSON summary to stdout")
@@ -53,7 +55,7 @@ def cmd_experiment(args) -> int:
                        contact_complementarity=args.complementarity == "on")
         depth = args.depth if args.depth is not None else (0.28 if args.name == "squat" else 0.10)
         kw = dict(depth=depth, step=args.step, load_kg=load.mass if load else 0.0,
-                  load_segment=load.segment if load else "chest")
+                  load_segment=load.segment if load else "chest", trunk=args.trunk)
         runs = {args.criterion: ex.run_experiment(args.name, config=cfg, progress=_progress(args.criterion), **kw)}
         if not args.no_compare and args.criterion != "min_norm":
             base = IKConfig(criterion="min_norm", pelvis=args.pelvis, pelvis_orientation=args.pelvis_orientation,
