@@ -414,3 +414,20 @@ def test_mocap_input_through_open_input(model, truth, tmp_path):
     assert src.finished
     with pytest.raises(ValueError, match="unknown option"):
         open_input(f"mocap:{path}?sped=2")
+
+
+def test_run_plays_a_clip_on_the_simulated_rig(model, truth, tmp_path, capsys):
+    """`muscleik run CONFIG --sim --input mocap:CLIP --speed S`: same loop and safety as any input."""
+    import json
+
+    from muscleik.cli import main
+
+    q0, qs = truth
+    path = tmp_path / "squat.trc"
+    write_trc(path, _markers(model, qs), RATE)
+    rc = main(["run", "dynamixel_leg", "--sim", "--input", f"mocap:{path}", "--speed", "0.5",
+               "--duration", "3", "--rate", "50", "--criterion", "min_norm", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0, out["faults"]
+    assert out["torque_off_at_exit"] and out["ticks"] > 20
+    assert out["max_tracking_error_rad"] < 0.2
