@@ -503,3 +503,22 @@ def test_udp_input_through_loop_then_watchdog():
     w = np.array(bus.writes)
     assert w[:, k].max() == pytest.approx(0.2 + 0.2, abs=0.01)  # followed the UDP target
     assert w[-1] == pytest.approx(DXL.to_actuators(DXL.parking_vector()), abs=1e-6)  # then parked
+
+
+def test_stop_requested_during_startup_never_enables_torque():
+    # a SIGINT/SIGTERM (or any request_stop) that lands while the start-up checks run must not
+    # be followed by torque on: the e-stop is latched before the torque-enable write
+    loop_box = []
+
+    class StopDuringSync(FakeBus):
+        def sync_goal_to_present(self):
+            loop_box[0].request_stop("SIGINT")
+            return super().sync_goal_to_present()
+
+    bus = StopDuringSync(DXL.actuator_specs())
+    loop = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), TrajectorySource(quick_squat()),
+                       LoopOptions(duration_s=1.0))
+    loop_box.append(loop)
+    stats = loop.run()
+    assert "enable" not in bus.calls and bus.writes == []
+    assert stats["stop_reason"] == "SIGINT" and stats["torque_off_at_exit"] and stats["faults"] == []

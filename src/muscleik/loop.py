@@ -169,8 +169,9 @@ class ControlLoop:
                 recorder = Recorder(Path(opts.record), self._columns(), opts.flush_every)
             elapsed = self._ticks(start, present, t0, stats, tick_ms, ik_ms, recorder)
         except StartupError as e:
-            self._stop_reason = "startup refused"
-            self._fault(t0, "startup", str(e), e.actuator_id)
+            if self._stop_reason is None:  # else a stop request ended the start-up: not a fault
+                self._stop_reason = "startup refused"
+                self._fault(t0, "startup", str(e), e.actuator_id)
         except BusError as e:
             self._stop_reason = "fault"
             self._fault(t0, e.kind, e.message, e.actuator_id)
@@ -229,6 +230,8 @@ class ControlLoop:
                                f"[{j.min_rad}, {j.max_rad}]; move it inside by hand", j.actuator_id)
         self.safety.reset(q)
         self.bus.sync_goal_to_present()
+        if self._stop_reason is not None:  # SIGINT/SIGTERM during the checks: never torque on
+            raise StartupError(f"stop requested ({self._stop_reason}) before torque on")
         self.bus.enable_torque()
         return q
 
