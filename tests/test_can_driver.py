@@ -49,6 +49,17 @@ def exit_was_last_special(twin: CanTwin, ids) -> bool:
     return all(twin.nodes[i].special_log and twin.nodes[i].special_log[-1][1] == "exit" for i in ids)
 
 
+def eventually(pred, timeout=5.0) -> bool:
+    """Poll `pred` until true or `timeout` s: exit frames are sent without awaiting replies, and
+    the node thread may be scheduled late on a loaded machine."""
+    end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 # ------------------------------------------------------------------ the control-loop path
 def test_start_twin_then_create_bus_holds_present_then_tracks_goals():
     acts = specs()
@@ -201,11 +212,10 @@ def test_each_fault_gives_typed_error_with_id_and_torque_off(fault, error_type, 
         assert e.value.actuator_id == 3 and str(e.value).startswith("actuator 3: ")
         assert needle in str(e.value)
         assert time.monotonic() - t0 < 2.5  # at=0.3 s plus one bounded transaction
-        time.sleep(0.05)  # let the node thread handle the exit frames
-        assert all_out_of_motor_mode(twin)
+        assert eventually(lambda: all_out_of_motor_mode(twin))
         assert bus.torque_enabled() == {i: False for i in bus.ids}
         reached = [1, 2, 4] if fault.startswith("unplug") else [1, 2, 3, 4]
-        assert exit_was_last_special(twin, reached)
+        assert eventually(lambda: exit_was_last_special(twin, reached))
         if fault.startswith("unplug"):
             assert bus.disable_torque() == [3]
 
@@ -220,8 +230,7 @@ def test_fault_during_enable_leaves_everything_out_of_motor_mode():
         bus._synced = True  # force the enable path past the guard to exercise its fault handling
         with pytest.raises(NoReply):
             bus.enable_torque()
-        time.sleep(0.05)
-        assert all_out_of_motor_mode(twin) and exit_was_last_special(twin, [1, 2, 3])
+        assert eventually(lambda: all_out_of_motor_mode(twin) and exit_was_last_special(twin, [1, 2, 3]))
 
 
 def test_short_delay_is_tolerated():
@@ -245,8 +254,7 @@ def test_dm8_error_status_and_twin_refusals():
             t0 = time.monotonic()
             while time.monotonic() - t0 < 5.0:
                 bus.write_positions(np.zeros(2))
-        time.sleep(0.05)
-        assert all_out_of_motor_mode(twin)
+        assert eventually(lambda: all_out_of_motor_mode(twin))
     with pytest.raises(ValueError, match="mit6 reply .* carries no error code"):
         CanTwin(specs(2), [FaultSpec.parse("over-temp:id=1")])
     with pytest.raises(ValueError, match="bad-crc"):
@@ -279,8 +287,7 @@ def test_sigterm_exits_motor_mode_and_handler_is_restored():
                 os.kill(os.getpid(), signal.SIGTERM)
                 time.sleep(1.0)  # the handler raises before this ends
         assert e.value.code == 128 + signal.SIGTERM
-        time.sleep(0.05)
-        assert all_out_of_motor_mode(twin) and exit_was_last_special(twin, [1, 2])
+        assert eventually(lambda: all_out_of_motor_mode(twin) and exit_was_last_special(twin, [1, 2]))
     assert signal.getsignal(signal.SIGTERM) == before
 
 
