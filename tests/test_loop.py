@@ -525,3 +525,27 @@ def test_stop_requested_during_startup_never_enables_torque():
     stats = loop.run()
     assert "enable" not in bus.calls and bus.writes == []
     assert stats["stop_reason"] == "SIGINT" and stats["torque_off_at_exit"] and stats["faults"] == []
+
+
+def test_adapter_gone_mid_run_still_returns_summary(tmp_path):
+    # a USB adapter unplugged mid-run: pyserial raises OSError (SerialException) on every write,
+    # the torque-off at exit included; the run must still end with its summary and close up
+    class Unplugged(FakeBus):
+        def write_positions(self, positions):
+            if len(self.writes) >= 20:
+                raise OSError(5, "Input/output error")
+            return super().write_positions(positions)
+
+        def disable_torque(self):
+            self.calls.append("disable")
+            raise OSError(5, "Input/output error")
+
+    bus = Unplugged(DXL.actuator_specs())
+    rec = tmp_path / "run.csv"
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), TrajectorySource(quick_squat()),
+                        LoopOptions(duration_s=2.0, record=rec)).run()
+    assert stats["stop_reason"] == "fault" and not stats["torque_off_at_exit"]
+    assert [f["kind"] for f in stats["faults"]][0] == "io"
+    assert any("disable_torque" in f["message"] for f in stats["faults"])
+    assert bus.calls[-2:] == ["disable", "close"]
+    assert len(rec.read_text().splitlines()) == 1 + 20

@@ -187,6 +187,8 @@ class ControlLoop:
                     torque_off = not unreachable
                 except BusError as e:
                     self._fault(t0, e.kind, f"disable_torque: {e.message}", e.actuator_id)
+                except OSError as e:  # the adapter itself is gone (pyserial/python-can I/O error)
+                    self._fault(t0, "io", f"disable_torque: {e}", None)
                 try:
                     self.bus.close()
                 except Exception as e:  # close must not hide the run's result
