@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import uuid
 
@@ -284,8 +285,11 @@ def test_sigterm_exits_motor_mode_and_handler_is_restored():
             with create_bus("can-mit", acts, **twin.bus_params) as bus:
                 bus.sync_goal_to_present()
                 bus.enable_torque()
-                os.kill(os.getpid(), signal.SIGTERM)
-                time.sleep(1.0)  # the handler raises before this ends
+                # Aimed at the main thread (the simulated nodes' threads must not take it); short
+                # sleeps let the handler run inside this block even on a loaded machine.
+                signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)
+                for _ in range(500):
+                    time.sleep(0.01)
         assert e.value.code == 128 + signal.SIGTERM
         assert eventually(lambda: all_out_of_motor_mode(twin) and exit_was_last_special(twin, [1, 2]))
     assert signal.getsignal(signal.SIGTERM) == before

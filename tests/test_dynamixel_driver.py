@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import dynamixel_sdk as sdk
@@ -148,8 +149,11 @@ def test_sigint_turns_torque_off_and_chains(twin):
         bus.sync_goal_to_present()
         bus.enable_torque()
         with pytest.raises(KeyboardInterrupt):
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(1)
+            # Aim at the main thread (the emulator's threads must not take the signal) and wait
+            # in short sleeps, so the handler runs inside this block even on a loaded machine.
+            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+            for _ in range(500):
+                time.sleep(0.01)
         assert wait_until(lambda: [twin.value(i, "torque_enable") for i in IDS] == [0] * len(IDS))
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 

@@ -212,3 +212,16 @@ def test_loop_solver_follows_feet_and_pelvis_orientation_targets(model):
     assert yaw == pytest.approx(0.03, abs=2e-3), r.status
     bad = solver.step(Targets(feet={"right": np.array([np.nan, 0, 0])}))
     assert "invalid" in bad.status
+
+
+def test_reused_sensitivity_stays_close_to_the_exact_steps(model):
+    exact = IK(model, IKConfig())
+    lagged = IK(model, IKConfig(sensitivity_every=4))
+    for k in range(1, 4):
+        t = exact.pelvis0 + np.array([0.0, 0.0, -0.002 * k])
+        qa, _, _ = exact.step(t)
+        exact.q = qa
+        qb, _, _ = lagged.step(t)
+        lagged.q = qb
+    assert lagged._sens_cache is not None and lagged._sens_cache[0] == 3  # computed once, reused twice
+    assert np.abs(model.difference(exact.q, lagged.q)).max() < 0.02

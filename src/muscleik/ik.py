@@ -56,6 +56,9 @@ class IKConfig:
     heel_pad: float = 0.0  # m; > 0: compliant heel pad in the contact statics (see Statics)
     heel_spring: float = 0.0  # N/m; > 0 (with heel_pad): the pad is a preloaded spring (see Statics)
     contact_complementarity: bool = True  # loaded foot points cannot lift within a step
+    # Recompute ∂f/∂θ every N steps only (1 = every step). The control loop uses > 1: at a high
+    # rate the posture moves little per tick and ∂f/∂θ is most of a step's cost.
+    sensitivity_every: int = 1
 
     def __post_init__(self):
         checks = {"criterion": CRITERIA, "ground": ("contact", "prescribed"), "weight": ("newton", "normalised"),
@@ -465,7 +468,10 @@ class IK:
         self.q0 = model.standing_posture() if q0 is None else np.array(q0, float)
         self.reset()
 
+    _sens_cache = None
+
     def reset(self, q: np.ndarray | None = None) -> None:
+        self._sens_cache = None
         self.q = (self.q0 if q is None else np.asarray(q, float)).copy()
         st = self.model.evaluate(self.q, bodies=self._bodies())
         self.toes = {s: (st.body_pos[f"toes_{s}"].copy(), st.body_mat[f"toes_{s}"].copy()) for s in SIDES}
@@ -522,7 +528,17 @@ class IK:
         if self.config.criterion == "muscle":
             res = self.statics.solve(st, mask)
             if res.feasible:
-                dfdq, dxdq = self.statics.sensitivity(q, res, st, full=True)
+                cached = self._sens_cache
+                # Reused while the contact set (and so the unknowns) is the same; a changed active
+                # set only makes the reused ∂f/∂θ an approximation, which is what N > 1 accepts.
+                reuse = (cached is not None and cached[0] < self.config.sensitivity_every
+                         and np.array_equal(cached[1], mask) and cached[2].shape == res.sense.shape)
+                if reuse:
+                    dfdq, dxdq = cached[3], cached[4]
+                    self._sens_cache = (cached[0] + 1, *cached[1:])
+                else:
+                    dfdq, dxdq = self.statics.sensitivity(q, res, st, full=True)
+                    self._sens_cache = (1, mask.copy(), res.sense.copy(), dfdq, dxdq)
                 return StepContext(m, self.config, q, st, mask, res, dfdq, dxdq)
         return StepContext(m, self.config, q, st, mask, res, dfdq)
 
@@ -654,5 +670,10 @@ def _rpy_to_mat(rpy) -> np.ndarray:
 
 
 def make_loop_solver(criterion: str = "muscle", rate_hz: float = 200, **cfg) -> LoopSolver:
-    """The solver the control loop uses (`muscleik run --criterion ...`)."""
+    """The solver the control loop uses (`muscleik run --criterion ...`).
+
+    At loop rates the target moves ≈ 1 mm per tick, so ∂f/∂θ is refreshed every 4th tick
+    (and whenever the contact or active set changes) unless `sensitivity_every` says otherwise.
+    """
+    cfg.setdefault("sensitivity_every", 4 if rate_hz >= 100 else 1)
     return LoopSolver(criterion, **cfg)
