@@ -13,7 +13,6 @@ current A (2.69 mA/count), temperature °C, voltage V.
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import threading
@@ -36,19 +35,19 @@ from muscleik.drivers.bus import (
     TorqueStateError,
 )
 from muscleik.drivers.dynamixel_tables import (
+    AMPS_PER_CURRENT_UNIT,
     MODELS_BY_NUMBER,
     OPERATING_MODES,
+    RAD_PER_TICK,
+    RADS2_PER_ACCELERATION_UNIT,
+    RADS_PER_VELOCITY_UNIT,
     STATUS_ERRORS,
+    TICKS_PER_REV,
     Model,
     decode_hardware_error,
 )
 
-TICKS_PER_REV = 4096
 CENTER_TICK = 2048
-RAD_PER_TICK = 2 * math.pi / TICKS_PER_REV
-RADS_PER_VEL_UNIT = 0.229 * 2 * math.pi / 60  # rad/s per velocity count
-AMPS_PER_CURRENT_UNIT = 2.69e-3
-RADS2_PER_ACC_UNIT = 214.577 * 2 * math.pi / 3600  # rad/s^2 per profile acceleration count
 
 ADDR_TORQUE_ENABLE = 64
 ADDR_HW_ERROR = 70
@@ -326,9 +325,9 @@ class DynamixelBus(Bus):
             if "current_limit" in opts:
                 self._write(aid, "current_limit", int(round(float(opts["current_limit"]) / AMPS_PER_CURRENT_UNIT)))
             vmax = m["velocity_limit"].default
-            self._write(aid, "profile_velocity", int(np.clip(round(spec.max_velocity / RADS_PER_VEL_UNIT), 1, vmax)))
+            self._write(aid, "profile_velocity", int(np.clip(round(spec.max_velocity / RADS_PER_VELOCITY_UNIT), 1, vmax)))
             acc = float(opts.get("profile_acceleration", 0.0))
-            self._write(aid, "profile_acceleration", int(round(acc / RADS2_PER_ACC_UNIT)))
+            self._write(aid, "profile_acceleration", int(round(acc / RADS2_PER_ACCELERATION_UNIT)))
             if spec.kp is not None:
                 self._write(aid, "position_p_gain", int(spec.kp))
             if spec.kd is not None:
@@ -431,7 +430,7 @@ class DynamixelBus(Bus):
         state = ActuatorState(
             ids=self.ids,
             position=ticks_to_rad(vals["present_position"]),
-            velocity=vals["present_velocity"] * RADS_PER_VEL_UNIT,
+            velocity=vals["present_velocity"] * RADS_PER_VELOCITY_UNIT,
             effort=vals["present_current"] * AMPS_PER_CURRENT_UNIT,
             error=vals["hardware_error_status"].astype(np.int64),
             temperature=vals["present_temperature"].astype(float),

@@ -13,6 +13,15 @@ from typing import Mapping
 
 EEPROM_END = 64  # addresses < 64 are locked while torque is on
 
+# X-series units (e-Manual): the one definition the driver, the emulator and the tables share.
+TICKS_PER_REV = 4096  # position counts per revolution; tick 2048 is the centre (0 rad)
+RPM_PER_VELOCITY_UNIT = 0.229  # velocity and profile velocity counts, rev/min
+RPM2_PER_ACCELERATION_UNIT = 214.577  # profile acceleration counts, rev/min^2
+AMPS_PER_CURRENT_UNIT = 2.69e-3  # current counts (XM/XH series), A
+RAD_PER_TICK = 2 * math.pi / TICKS_PER_REV
+RADS_PER_VELOCITY_UNIT = RPM_PER_VELOCITY_UNIT * 2 * math.pi / 60
+RADS2_PER_ACCELERATION_UNIT = RPM2_PER_ACCELERATION_UNIT * 2 * math.pi / 3600
+
 
 @dataclass(frozen=True)
 class Field:
@@ -40,16 +49,16 @@ def _x_series(current_limit: int, velocity_limit: int, pos_p: int, pos_d: int, v
         "operating_mode": Field(11, 1, default=3),
         "secondary_id": Field(12, 1, default=255),
         "protocol_type": Field(13, 1, default=2),
-        "homing_offset": Field(20, 4, 2 * math.pi / 4096, "rad", signed=True),
-        "moving_threshold": Field(24, 4, 0.229 * 2 * math.pi / 60, "rad/s", default=10),
+        "homing_offset": Field(20, 4, RAD_PER_TICK, "rad", signed=True),
+        "moving_threshold": Field(24, 4, RADS_PER_VELOCITY_UNIT, "rad/s", default=10),
         "temperature_limit": Field(31, 1, 1.0, "degC", default=80),
         "max_voltage_limit": Field(32, 2, 0.1, "V", default=160),
         "min_voltage_limit": Field(34, 2, 0.1, "V", default=95),
         "pwm_limit": Field(36, 2, default=885),
-        "current_limit": Field(38, 2, 2.69e-3, "A", default=current_limit),
-        "velocity_limit": Field(44, 4, 0.229 * 2 * math.pi / 60, "rad/s", default=velocity_limit),
-        "max_position_limit": Field(48, 4, 2 * math.pi / 4096, "rad", default=4095),
-        "min_position_limit": Field(52, 4, 2 * math.pi / 4096, "rad", default=0),
+        "current_limit": Field(38, 2, AMPS_PER_CURRENT_UNIT, "A", default=current_limit),
+        "velocity_limit": Field(44, 4, RADS_PER_VELOCITY_UNIT, "rad/s", default=velocity_limit),
+        "max_position_limit": Field(48, 4, RAD_PER_TICK, "rad", default=4095),
+        "min_position_limit": Field(52, 4, RAD_PER_TICK, "rad", default=0),
         "startup_configuration": Field(60, 1),
         "shutdown": Field(63, 1, default=0b110100),
         "torque_enable": Field(64, 1),
@@ -66,20 +75,20 @@ def _x_series(current_limit: int, velocity_limit: int, pos_p: int, pos_d: int, v
         "feedforward_1st_gain": Field(90, 2),
         "bus_watchdog": Field(98, 1),
         "goal_pwm": Field(100, 2, signed=True, default=885),
-        "goal_current": Field(102, 2, 2.69e-3, "A", signed=True, default=current_limit),
-        "goal_velocity": Field(104, 4, 0.229 * 2 * math.pi / 60, "rad/s", signed=True),
-        "profile_acceleration": Field(108, 4, 214.577 * 2 * math.pi / 3600, "rad/s^2"),
-        "profile_velocity": Field(112, 4, 0.229 * 2 * math.pi / 60, "rad/s"),
-        "goal_position": Field(116, 4, 2 * math.pi / 4096, "rad", signed=True, default=2048),
+        "goal_current": Field(102, 2, AMPS_PER_CURRENT_UNIT, "A", signed=True, default=current_limit),
+        "goal_velocity": Field(104, 4, RADS_PER_VELOCITY_UNIT, "rad/s", signed=True),
+        "profile_acceleration": Field(108, 4, RADS2_PER_ACCELERATION_UNIT, "rad/s^2"),
+        "profile_velocity": Field(112, 4, RADS_PER_VELOCITY_UNIT, "rad/s"),
+        "goal_position": Field(116, 4, RAD_PER_TICK, "rad", signed=True, default=2048),
         "realtime_tick": Field(120, 2, 1e-3, "s", access=R),
         "moving": Field(122, 1, access=R),
         "moving_status": Field(123, 1, access=R),
         "present_pwm": Field(124, 2, access=R, signed=True),
-        "present_current": Field(126, 2, 2.69e-3, "A", access=R, signed=True),
-        "present_velocity": Field(128, 4, 0.229 * 2 * math.pi / 60, "rad/s", access=R, signed=True),
-        "present_position": Field(132, 4, 2 * math.pi / 4096, "rad", access=R, signed=True, default=2048),
-        "velocity_trajectory": Field(136, 4, 0.229 * 2 * math.pi / 60, "rad/s", access=R, signed=True),
-        "position_trajectory": Field(140, 4, 2 * math.pi / 4096, "rad", access=R, signed=True),
+        "present_current": Field(126, 2, AMPS_PER_CURRENT_UNIT, "A", access=R, signed=True),
+        "present_velocity": Field(128, 4, RADS_PER_VELOCITY_UNIT, "rad/s", access=R, signed=True),
+        "present_position": Field(132, 4, RAD_PER_TICK, "rad", access=R, signed=True, default=2048),
+        "velocity_trajectory": Field(136, 4, RADS_PER_VELOCITY_UNIT, "rad/s", access=R, signed=True),
+        "position_trajectory": Field(140, 4, RAD_PER_TICK, "rad", access=R, signed=True),
         "present_input_voltage": Field(144, 2, 0.1, "V", access=R, default=120),
         "present_temperature": Field(146, 1, 1.0, "degC", access=R, default=30),
         "backup_ready": Field(147, 1, access=R),

@@ -30,16 +30,22 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Iterable, Mapping, Sequence
 
-from muscleik.drivers.dynamixel_tables import EEPROM_END, MODELS_BY_NAME, Model, hardware_error_bits, model_by_name
+from muscleik.drivers.dynamixel_tables import (
+    EEPROM_END,
+    MODELS_BY_NAME,
+    RPM2_PER_ACCELERATION_UNIT as _ACC_UNIT,
+    RPM_PER_VELOCITY_UNIT as _RPM_UNIT,
+    TICKS_PER_REV,
+    Model,
+    hardware_error_bits,
+    model_by_name,
+)
 from muscleik.sim import FaultSpec
 from muscleik.sim import dxl_protocol as P
 
-TICKS_PER_REV = 4096
 # Read-only addresses outside the named fields (any write there is an access error).
 _READ_ONLY_RANGES = [(0, 7), (69, 71), (120, 148)]
 _VALID_OPERATING_MODES = {0, 1, 3, 4, 5, 16}
-_RPM_UNIT = 0.229  # rev/min per velocity count
-_ACC_UNIT = 214.577  # rev/min^2 per acceleration count
 
 
 @dataclass
