@@ -58,12 +58,16 @@ class _HeelWatch:
 
 
 def _progress(stop: threading.Event, duration: float) -> None:
+    """A progress bar on a terminal; a line every 2 s in a log."""
+    tty = sys.stderr.isatty()
     t0 = time.monotonic()
-    while not stop.wait(0.25):
+    while not stop.wait(0.25 if tty else 2.0):
         t = time.monotonic() - t0
         bar = int(30 * min(1.0, t / duration))
-        print(f"\rdemo: [{'#' * bar}{'.' * (30 - bar)}] {t:4.1f}/{duration:.0f} s", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+        text = f"demo: [{'#' * bar}{'.' * (30 - bar)}] {t:4.1f}/{duration:.0f} s"
+        print(f"\r{text}" if tty else text, end="" if tty else "\n", file=sys.stderr, flush=True)
+    if tty:
+        print(file=sys.stderr)
 
 
 def _plots(record: Path, heel: list, out: Path) -> Path:
