@@ -28,3 +28,12 @@ def test_bench_only_subset(capsys):
 
 def test_bench_unknown_key(capsys):
     assert main(["bench", "--only", "nope"]) == 2
+
+
+def test_statics_external_force_changes_the_ground_force(capsys):
+    assert main(["statics", "--force", "pelvis=0,0,-100", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    # A 100 N push down on the pelvis adds 100 N to what the feet carry.
+    assert abs(sum(out["grf_vertical_n"].values()) - (out["total_mass_kg"] * 9.81 + 100)) < 1.0
+    assert main(["statics", "--force", "pelvis=0,0"]) == 2
+    assert "three components" in capsys.readouterr().err

@@ -49,6 +49,20 @@ class Load:
     point: tuple[float, float, float] | None = None
 
     @classmethod
+    def parse_force(cls, text: str) -> "Load":
+        """Parse `SEGMENT=FX,FY,FZ` (newtons, world frame; e.g. `pelvis=0,0,-100`)."""
+        if "=" not in text:
+            raise ModelError(f"force {text!r}: expected SEGMENT=FX,FY,FZ (N), e.g. pelvis=0,0,-100")
+        seg, vec = text.split("=", 1)
+        try:
+            f = tuple(float(v) for v in vec.split(","))
+        except ValueError:
+            raise ModelError(f"force {text!r}: {vec!r} is not three numbers (N)") from None
+        if len(f) != 3:
+            raise ModelError(f"force {text!r}: expected three components FX,FY,FZ, got {len(f)}")
+        return cls(seg.strip(), 0.0, f)
+
+    @classmethod
     def parse(cls, text: str) -> "Load":
         """Parse `SEGMENT=KG` (e.g. `chest=40`)."""
         if "=" not in text:

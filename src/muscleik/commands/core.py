@@ -13,6 +13,8 @@ def register(sub) -> None:
     p.add_argument("--pose", choices=("stand", "squat"), default="stand")
     p.add_argument("--depth", type=float, default=0.15, help="pelvis drop of the squat pose, m")
     p.add_argument("--load", action="append", default=[], metavar="SEGMENT=KG", help="added mass, e.g. chest=40")
+    p.add_argument("--force", action="append", default=[], metavar="SEGMENT=FX,FY,FZ",
+                   help="external force on a segment, N in the world frame (x forward, z up)")
     p.add_argument("--ground", choices=("contact", "prescribed"), default="contact")
     p.add_argument("--model", default=None, help="MuJoCo XML with muscle actuators (default: embedded myolegs)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -47,7 +49,8 @@ def statics_summary(pose: str = "stand", loads=(), ground: str = "contact", dept
         "solve_ms": ms,
         "pose": pose,
         "ground": ground,
-        "loads": [f"{ld.segment}={ld.mass:g}" for ld in model.loads],
+        "loads": [f"{ld.segment}={ld.mass:g}" if ld.force is None else f"{ld.segment} force {ld.force} N"
+                  for ld in model.loads],
     }
     if not res.feasible:
         out["infeasible_dofs"] = [{"dof": n, "shortfall": v} for n, v in res.infeasible_dofs]
@@ -55,10 +58,11 @@ def statics_summary(pose: str = "stand", loads=(), ground: str = "contact", dept
 
 
 def cmd_statics(args) -> int:
-    from muscleik.model import ModelError
+    from muscleik.model import Load, ModelError
 
     try:
-        out = statics_summary(args.pose, args.load, args.ground, args.depth, args.model)
+        loads = [Load.parse(x) for x in args.load] + [Load.parse_force(x) for x in args.force]
+        out = statics_summary(args.pose, loads, args.ground, args.depth, args.model)
     except ModelError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
