@@ -11,13 +11,12 @@ from muscleik.benchmarks.bench_core import summarise
 N_STEPS = 300
 
 
-def _steps(criterion: str) -> tuple[list, dict]:
+def _steps(criterion: str) -> list:
     from muscleik.ik import IK, IKConfig
     from muscleik.model import Model
 
     model = Model()
     ik = IK(model, IKConfig(criterion=criterion))
-    parts = {"model_eval": [], "statics": [], "sensitivity": [], "qp": []}
     out = []
     target0 = ik.pelvis0.copy()
     for k in range(N_STEPS):
@@ -25,16 +24,15 @@ def _steps(criterion: str) -> tuple[list, dict]:
         depth = 0.15 * (1 - np.cos(2 * np.pi * k / N_STEPS)) / 2
         target = target0 + np.array([0.0, 0.0, -depth])
         t0 = time.perf_counter()
-        q, sr, ctx = ik.step(target)
+        q, _, _ = ik.step(target)
         out.append((time.perf_counter() - t0) * 1e3)
         ik.q = q
-        parts["qp"].append(sr.qp_ms)
-    return out, parts
+    return out
 
 
 def _breakdown(criterion: str = "muscle") -> dict:
     """Median time of each part of a muscle step (ms): where the time goes."""
-    from muscleik.ik import IK, IKConfig, solve_step
+    from muscleik.ik import IK, IKConfig
     from muscleik.model import Model
 
     model = Model()
@@ -60,12 +58,11 @@ def _breakdown(criterion: str = "muscle") -> dict:
 
 
 def ik_step_ms() -> dict:
-    muscle, _ = _steps("muscle")
-    base, _ = _steps("min_norm")
+    muscle = _steps("muscle")
+    base = _steps("min_norm")
     ratio = float(np.median(muscle) / np.median(base))
     return summarise(muscle, ratio_to_min_norm=ratio, breakdown_ms=_breakdown())
 
 
 def min_norm_step_ms() -> dict:
-    base, _ = _steps("min_norm")
-    return summarise(base)
+    return summarise(_steps("min_norm"))

@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from muscleik.model import SIDES, Load, Model, State
+from muscleik.model import SIDES, Model, State
 from muscleik.statics import CONTACT_TOL, Statics, StaticsResult
 from muscleik.targets import SolveResult, Targets
 

@@ -414,7 +414,7 @@ class Statics:
             st = m.evaluate(q)
         mask = res.contact_mask
         A, b, lower, upper, rows, nm = self.problem(st, mask)
-        x, lam = res.x, res.multipliers
+        x = res.x
         nx = A.shape[1]
         C, dvec = self._ineq(st, mask, nx, nm)
         act = (res.sense[nx + A.shape[0]:] & _ACTIVE).astype(bool) if len(dvec) else np.zeros(0, bool)
