@@ -225,3 +225,22 @@ def test_reused_sensitivity_stays_close_to_the_exact_steps(model):
         lagged.q = qb
     assert lagged._sens_cache is not None and lagged._sens_cache[0] == 3  # computed once, reused twice
     assert np.abs(model.difference(exact.q, lagged.q)).max() < 0.02
+
+
+def test_a_step_that_would_lift_the_toes_is_shortened_or_refused(model, monkeypatch):
+    import muscleik.ik as ikmod
+
+    ik = IK(model, IKConfig(criterion="min_norm"))
+    real = ikmod.solve_step
+
+    def reckless(ctx, tasks, cons):
+        sr = real(ctx, tasks, cons)
+        sr.dtheta = sr.dtheta.copy()
+        sr.dtheta[model.index["knee_angle_r"]] += 0.4  # far outside what the toes task allows
+        return sr
+
+    monkeypatch.setattr(ikmod, "solve_step", reckless)
+    q, sr, _ = ik.step(ik.pelvis0 + np.array([0, 0, -0.005]))
+    st = model.evaluate(q, bodies=("toes_r", "toes_l"))
+    assert np.linalg.norm(st.body_pos["toes_r"] - ik.toes["r"][0]) <= IK.HARD_TOL
+    assert "shortened" in sr.status or "refused" in sr.status

@@ -553,8 +553,39 @@ class IK:
             sr.status = "statics infeasible (" + (ctx.statics.status if ctx.statics else "?") + "); min_norm step"
         else:
             sr = solve_step(ctx, self.tasks_for(pelvis_target), self.constraints())
-        q = self.model.integrate(self.q, sr.dtheta)
+        q = self._checked(ctx, sr, pelvis_target)
         return q, sr, ctx
+
+    HARD_TOL = 1e-3  # m: toes off their pose / a point below the floor beyond this is refused
+
+    def _checked(self, ctx: StepContext, sr: StepResult, goal) -> np.ndarray:
+        """q ⊕ Δθ, shortened until the hard constraints still hold on the real (nonlinear) model.
+
+        The QP meets the toes task and the floor only to first order; a long step can leave the
+        toes millimetres off. Such a step is halved (up to 4 times) and otherwise not taken, so
+        the IK never returns a posture that breaks a hard constraint it did not break before.
+        """
+        feet = [t for t in self.tasks_for(goal) if isinstance(t, BodyFixed)]
+
+        def violation(st: State) -> float:
+            drift = max(t.error(st) for t in feet)
+            below = max(0.0, -float(st.contact_pos[:, 2].min()) - (ctx.config.heel_pad if ctx.config.heel_spring > 0 else 0.0))
+            return max(drift, below)
+
+        before = violation(ctx.st)
+        d = sr.dtheta
+        for _ in range(5):
+            q = self.model.integrate(self.q, d)
+            after = violation(self.model.evaluate(q, bodies=self._bodies(), bounds=False))
+            if after <= max(before, self.HARD_TOL):
+                if d is not sr.dtheta:
+                    sr.status += "; step shortened to keep the hard constraints"
+                    sr.dtheta = d
+                return q
+            d = 0.5 * d
+        sr.status = "step refused: it would break the toes or floor constraint"
+        sr.dtheta = np.zeros_like(sr.dtheta)
+        return self.q.copy()
 
     def solve(self, pelvis_target, max_iter: int = 40, tol: float = 2e-4) -> IKState:
         """Iterate steps until the targets are reached (or no progress). Never returns NaN.
