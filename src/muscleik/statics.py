@@ -107,6 +107,7 @@ class Statics:
         self.heel_spring = heel_spring
         self._is_heel = np.array([c.kind == "heel" for c in model.contacts], bool)
         self._warm: tuple | None = None  # (key, sense)
+        self._H = None  # ((nx, nm), diagonal, dense) of the last problem size
         self._setup_branches()
 
     # ------------------------------------------------------------------ problem data
@@ -224,10 +225,12 @@ class Statics:
             mask = self.contact_mask(st)
         A, b, lower, upper, rows, nm = self.problem(st, mask)
         nx = A.shape[1]
-        h = self._hessian(nx, nm)
-        H = np.diag(h)
+        if self._H is None or self._H[0] != (nx, nm):
+            h = self._hessian(nx, nm)
+            self._H = ((nx, nm), h, np.diag(h))
+        h, H = self._H[1], self._H[2]
         C, dvec = self._ineq(st, mask, nx, nm)
-        key = (self.ground, nx, tuple(mask))
+        key = (self.ground, nx, mask.tobytes())
         ne = A.shape[0]
         sense = np.zeros(nx + ne + len(dvec), dtype=np.int32)
         sense[nx:nx + ne] = _EQ
@@ -235,9 +238,12 @@ class Statics:
             sense[:nx] = self._warm[1][:nx]
             sense[nx + ne:] = self._warm[1][nx + ne:]
         bounds_ok = np.all(lower <= upper + 1e-9) and np.all(dvec >= -1e-9)
-        AC = np.vstack([A, C])
-        bu = np.concatenate([upper, b, dvec])
-        bl = np.concatenate([lower, b, np.full(len(dvec), -np.inf)])
+        if len(dvec):
+            AC = np.vstack([A, C])
+            bu = np.concatenate([upper, b, dvec])
+            bl = np.concatenate([lower, b, np.full(len(dvec), -np.inf)])
+        else:
+            AC, bu, bl = A, np.concatenate([upper, b]), np.concatenate([lower, b])
         cold = sense.copy()
         cold[:nx] = 0
         cold[nx + ne:] = 0
