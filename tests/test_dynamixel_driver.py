@@ -144,7 +144,16 @@ def test_torque_off_on_exception_in_with_block(twin):
     assert [twin.value(i, "torque_enable") for i in IDS] == [0] * len(IDS)
 
 
-def test_sigint_turns_torque_off_and_chains(twin):
+@pytest.fixture
+def interactive_sigint():
+    """SIGINT as in an interactive Python (KeyboardInterrupt). A process started in the background
+    inherits SIGINT ignored, and Python then keeps it ignored."""
+    prev = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, prev)
+
+
+def test_sigint_turns_torque_off_and_chains(twin, interactive_sigint):
     with open_bus(twin) as bus:
         bus.sync_goal_to_present()
         bus.enable_torque()
