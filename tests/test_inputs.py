@@ -316,3 +316,41 @@ def test_parse_ids_shared_by_the_simulated_buses():
     for bad in ("3-1", "1,1", "", "x", "300"):
         with pytest.raises(ValueError):
             parse_ids(bad)
+
+
+def test_spacemouse_mapping_from_synthetic_states():
+    from types import SimpleNamespace as S
+
+    import pytest
+
+    from muscleik.inputs import SpaceMouseMapper, SpaceMouseMapping
+
+    m = SpaceMouseMapper(SpaceMouseMapping(speed_mps=0.1, dead_zone=0.1))
+    m.update(S(x=0.0, y=1.0, z=-0.05, buttons=[0, 0]), 0.0)  # push forward, z inside the dead zone
+    t = m.targets(0.5)
+    assert t.pelvis_offset[0] == pytest.approx(0.05)  # 0.1 m/s for 0.5 s
+    assert t.pelvis_offset[2] == 0.0 and not t.estop
+    m.update(S(x=0.0, y=0.0, z=-1.0, buttons=[0, 0]), 0.5)  # press down
+    t = m.targets(10.0)
+    assert t.pelvis_offset[2] == pytest.approx(-0.30)  # clamped to the bound
+    m.update(S(x=0.0, y=0.0, z=float("nan"), buttons=[0, 1]), 10.0)  # NaN ignored, e-stop latched
+    m.update(S(x=0.0, y=0.0, z=0.0, buttons=[0, 0]), 10.1)
+    assert m.targets(10.2).estop and np.isfinite(m.targets(10.2).pelvis_offset).all()
+    dead_man = SpaceMouseMapper(SpaceMouseMapping(enable_button=0))
+    dead_man.update(S(x=1.0, y=0.0, z=0.0, buttons=[0, 0]), 0.0)
+    assert np.all(dead_man.targets(1.0).pelvis_offset == 0.0)  # not held: no motion
+    with pytest.raises(ValueError, match="axes"):
+        SpaceMouseMapping(axes={"w": ("x", 1.0)})
+
+
+def test_spacemouse_input_without_the_library_says_what_to_install():
+    import importlib.util
+
+    import pytest
+
+    from muscleik.inputs import open_input
+
+    if importlib.util.find_spec("pyspacemouse") is not None:
+        pytest.skip("pyspacemouse installed: the message for a missing library cannot be shown")
+    with pytest.raises(RuntimeError, match=r"muscleik\[spacemouse\]"):
+        open_input("spacemouse")

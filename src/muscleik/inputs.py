@@ -409,6 +409,114 @@ def _open_gamepad(arg: str, mapping: GamepadMapping | None = None, **_) -> Gamep
     return GamepadSource(device, mapping or GamepadMapping())
 
 
+# =========================================================================== 3D mouse
+@dataclass(frozen=True)
+class SpaceMouseMapping:
+    """A 3D mouse (3Dconnexion SpaceMouse, via pyspacemouse) moving the pelvis target.
+
+    axes: device axis (x, y, z: the cap's translations, in [-1, 1]) -> (pelvis axis, sign).
+    The cap's push moves the pelvis the same way (push forward -> forward, press down -> down).
+    Dead zone, speed limit and bounds as for the gamepad; buttons by index in the device's
+    button list: `estop_button` latches an e-stop, `enable_button` (None: always enabled) is a
+    dead-man button.
+    """
+
+    axes: Mapping[str, tuple[str, float]] = field(default_factory=lambda: {
+        "y": ("x", 1.0), "x": ("y", -1.0), "z": ("z", 1.0)})
+    dead_zone: float = 0.1
+    speed_mps: float = 0.05
+    bounds: Mapping[str, tuple[float, float]] = field(default_factory=lambda: {
+        "x": (-0.08, 0.08), "y": (-0.08, 0.08), "z": (-0.30, 0.02)})
+    enable_button: int | None = None
+    estop_button: int = 1
+
+    def __post_init__(self):
+        for name, (axis, _) in self.axes.items():
+            if name not in ("x", "y", "z") or axis not in ("x", "y", "z"):
+                raise ValueError(f"3D mouse mapping: {name} -> {axis}: device and pelvis axes are x, y or z")
+        if not 0 <= self.dead_zone < 1 or not self.speed_mps > 0:
+            raise ValueError("3D mouse mapping: dead_zone in [0, 1) and speed_mps > 0")
+
+
+class SpaceMouseMapper(GamepadMapper):
+    """Pure: 3D mouse states in (`update`), the same integrated pelvis targets as the gamepad out.
+    Tests feed it synthetic states (any object with x, y, z and a `buttons` list)."""
+
+    def __init__(self, mapping: SpaceMouseMapping = SpaceMouseMapping()):
+        super().__init__(GamepadMapping(axes={}, dead_zone=mapping.dead_zone, speed_mps=mapping.speed_mps,
+                                        bounds=mapping.bounds, enable_button=None))
+        self.sm = mapping
+        self.enabled = mapping.enable_button is None
+
+    def update(self, state, t: float) -> None:
+        self.advance(t)
+        dz = self.sm.dead_zone
+        defl = np.zeros(3)
+        for dev, (axis, sign) in self.sm.axes.items():
+            v = float(np.clip(getattr(state, dev, 0.0), -1.0, 1.0))
+            if not math.isfinite(v) or abs(v) <= dz:
+                continue
+            defl[self._AXIS_INDEX[axis]] += sign * math.copysign((abs(v) - dz) / (1.0 - dz), v)
+        self._deflection[:] = np.clip(defl, -1.0, 1.0)
+        buttons = list(getattr(state, "buttons", []) or [])
+        if self.sm.estop_button < len(buttons) and buttons[self.sm.estop_button]:
+            self.estop = True  # latched
+        if self.sm.enable_button is not None:
+            self.enabled = self.sm.enable_button < len(buttons) and bool(buttons[self.sm.enable_button])
+
+
+class SpaceMouseSource:
+    """A 3D mouse read by the optional `pyspacemouse` library in a daemon thread (≈ 100 Hz)."""
+
+    def __init__(self, mapping: SpaceMouseMapping = SpaceMouseMapping(), clock: Clock = time.monotonic):
+        try:
+            import pyspacemouse
+        except ImportError:
+            raise RuntimeError("the 3D mouse input needs pyspacemouse: pip install 'muscleik[spacemouse]'") from None
+        if not pyspacemouse.open():
+            raise RuntimeError("no 3D mouse found (pyspacemouse.open() failed): plug it in and check the "
+                               "hidraw device permissions (udev rule)")
+        self._lib = pyspacemouse
+        self.clock = clock
+        self.mapper = SpaceMouseMapper(mapping)
+        self._lock = threading.Lock()
+        self._alive = True
+        self.finished = False
+        self._thread = threading.Thread(target=self._run, name="spacemouse", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while self._alive:
+                state = self._lib.read()
+                with self._lock:
+                    self.mapper.update(state, self.clock())
+                time.sleep(0.01)
+        except Exception:
+            pass  # unplugged: read() goes stale and the loop's watchdog holds, then parks
+        finally:
+            self._alive = False
+
+    def read(self) -> Targets | None:
+        if not self._alive:
+            return None
+        with self._lock:
+            return self.mapper.targets(self.clock())
+
+    def close(self) -> None:
+        self._alive = False
+        try:
+            self._lib.close()
+        except Exception:
+            pass
+
+
+def _open_spacemouse(arg: str, **_) -> SpaceMouseSource:
+    if arg:
+        raise ValueError("spacemouse input takes no argument (the first 3D mouse found is used)")
+    return SpaceMouseSource()
+
+
 # =========================================================================== UDP
 UDP_DEFAULT_PORT = 9870
 UDP_MAX_BYTES = 2048
@@ -542,4 +650,5 @@ def _open_udp(arg: str, host: str = "127.0.0.1", **_) -> UdpSource:
 register_input("trajectory", _open_trajectory)
 register_input("gamepad", _open_gamepad)
 register_input("udp", _open_udp)
+register_input("spacemouse", _open_spacemouse)
 
