@@ -177,7 +177,7 @@ class Statics:
                 mask = mask & ~self._is_heel
             idx = np.flatnonzero(mask)
             # Columns of point i: J_iᵀ D (its four pyramid edges), all points at once.
-            Jc = np.einsum("kin,ie->nke", st.J_contact[idx], self.D).reshape(m.n, 4 * idx.size)
+            Jc = (st.J_contact[idx].transpose(2, 0, 1) @ self.D).reshape(m.n, 4 * idx.size)
             A = np.hstack([st.B, Jc])
             b = st.tau_required.copy()
             if self.heel_spring > 0:
