@@ -142,3 +142,17 @@ def test_trunk_variant_adds_a_lumbar_joint_held_by_two_muscles():
     r = Statics(m).solve(st)
     assert r.feasible
     assert r.forces[-2] > 100.0 and r.forces[-1] < r.forces[-2]
+
+
+def test_strength_factor_scales_every_muscle_in_the_mujoco_model_too(stand):
+    weak = Model(strength=0.5)
+    full = Model()
+    np.testing.assert_allclose(weak.muscle.f0, 0.5 * full.muscle.f0)
+    st = weak.evaluate(stand)
+    d = mujoco.MjData(weak.m)
+    d.qpos[:] = st.qpos
+    d.act[:] = 1.0
+    mujoco.mj_forward(weak.m, d)
+    np.testing.assert_allclose(-d.actuator_force[weak.muscle_ids], st.f_max, rtol=1e-10, atol=1e-9)
+    with pytest.raises(ModelError, match="strength"):
+        Model(strength=0.0)

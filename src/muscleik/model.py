@@ -135,7 +135,8 @@ class Model:
     """
 
     def __init__(self, path: str | Path | None = None, *, joint_limits: bool = True,
-                 loads: Sequence[Load] = (), mjmodel: mujoco.MjModel | None = None, trunk: bool = False):
+                 loads: Sequence[Load] = (), mjmodel: mujoco.MjModel | None = None, trunk: bool = False,
+                 strength: float = 1.0):
         if mjmodel is not None:
             self.m = mjmodel
             self.source = "custom"
@@ -151,6 +152,11 @@ class Model:
             except Exception as e:  # mujoco raises ValueError with the parser message
                 raise ModelError(f"model file {p} could not be loaded: {e}") from None
             self.source = str(p)
+        if not (math.isfinite(strength) and strength > 0):
+            raise ModelError(f"strength must be a positive factor, got {strength}")
+        self.strength = strength
+        if strength != 1.0:
+            self._scale_muscles(strength)
         self.d = mujoco.MjData(self.m)
         self.joint_limits = joint_limits
         self._setup_coordinates()
@@ -239,6 +245,20 @@ class Model:
         self.muscle = MuscleParams.from_model(m, self.muscle_ids)
         # Crowninshield's weights: A_i proportional to the peak isometric force (∝ PCSA).
         self.muscle_area = self.muscle.f0 / self.muscle.f0.max()
+
+    def _scale_muscles(self, factor: float) -> None:
+        """All peak isometric forces × factor, in the MuJoCo model itself (so its own actuator
+        forces agree). A sensitivity knob: MyoLeg's forces (Rajagopal lineage) are about twice
+        those of the Delp 1990 model the paper's lineage uses."""
+        m = self.m
+        for a in range(m.nu):
+            if int(m.actuator_gaintype[a]) == int(mujoco.mjtGain.mjGAIN_MUSCLE):
+                if m.actuator_gainprm[a, 2] > 0:
+                    m.actuator_gainprm[a, 2] *= factor
+                    m.actuator_biasprm[a, 2] *= factor
+                else:  # force from scale/acc0
+                    m.actuator_gainprm[a, 3] *= factor
+                    m.actuator_biasprm[a, 3] *= factor
 
     def _setup_contacts(self) -> None:
         """Heel, metatarsal-head and toe-tip points of each foot, at floor level of the reference pose.
