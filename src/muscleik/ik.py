@@ -331,7 +331,10 @@ def stack_qp(H, lo, hi, task_rows, con_rows, scale=1.0, drop=frozenset(), soft_p
     for t, J, e in task_rows:
         pelvis = isinstance(t, PelvisPosition)
         e = e * scale if pelvis else e
-        if getattr(t, "soft", False) or (soft_pelvis and pelvis):
+        # The last-resort plan trades the pelvis position and orientation off in least squares;
+        # the toes stay hard.
+        relaxed = soft_pelvis and (pelvis or (isinstance(t, BodyOrientation) and t.body == "pelvis"))
+        if getattr(t, "soft", False) or relaxed:
             w = 1e3 * max(1.0, np.trace(H) / n)
             Hs += w * J.T @ J
             f -= w * J.T @ e
@@ -624,8 +627,10 @@ class IK:
         drift = max(t.error(st) for t in feet_tasks)
         if perr > 1e-3 and "not met" not in status:
             status = f"pelvis task not met ({perr * 1000:.1f} mm short)"
-        elif perr <= 1e-3 and drift <= 1e-3 and status in ("no feasible step", "pelvis step reduced"):
-            status = "ok"  # the targets were reached; the last step had nothing feasible left to do
+        elif perr <= 1e-3 and drift <= 1e-3 and (res is None or res.feasible):
+            # The targets are met within 1 mm at a statically feasible posture: whatever fallback
+            # the last step needed (nothing feasible left to do, a relaxed plan), the result is ok.
+            status = "ok"
         return IKState(self.q.copy(), status, it, perr, drift, res, st, times)
 
     def _drift(self, st: State) -> float:
