@@ -393,6 +393,37 @@ class Statics:
         assert len(rows) == nrows
         return cols, rows
 
+    def _root_rotation_terms(self, st: State, mask, act, c: int, shape, nm: int):
+        """∂A/∂θ_c and ∂b/∂θ_c for a root rotation θ_c (contact model), without an evaluation.
+
+        Turning the root turns the whole body rigidly about the root origin, about the world
+        axis u = R e_c. Moment arms are relative geometry and do not change; the Jacobian columns
+        of every point turn with the body (J_rest ← R_u J_rest) except the root translations,
+        which stay the identity. So with world-fixed pyramid edges D and gravity g:
+        ∂(J_iᵀ D)/∂θ_c = [0; −J_restᵀ [u]× D], ∂b/∂θ_c = [0; M J_com,restᵀ (u × g)], and a heel
+        pad's capacity k(pad − z) changes by −k ∂z/∂θ_c.
+        """
+        m = self.model
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, st.qpos[3:7])
+        u = R.reshape(3, 3)[:, c - 3]
+        n = m.n
+        dA = np.zeros(shape)
+        idx = np.flatnonzero(mask)
+        if idx.size:
+            uD = np.cross(u[:, None], self.D, axis=0)  # [u]× D, 3×4
+            Jr = st.J_contact[idx][:, :, 3:]  # (k, 3, n−3)
+            blocks = -(Jr.transpose(0, 2, 1) @ uD)  # (k, n−3, 4)
+            dA[3:n, nm:nm + 4 * idx.size] = blocks.transpose(1, 0, 2).reshape(n - 3, 4 * idx.size)
+        db = np.zeros(shape[0])
+        g = np.array([0.0, 0.0, -GRAVITY])
+        db[3:n] = st.total_mass * (st.J_com[:, 3:].T @ np.cross(u, g))
+        if shape[0] > n:  # active heel-pad capacity rows, in the order `_ineq` makes them
+            heels = [i for i in idx if self._is_heel[i]]
+            for r, i in enumerate(np.asarray(heels)[act]):
+                db[n + r] = -self.pad_stiffness * st.J_contact[i, 2, c]
+        return dA, db
+
     def _root_gravity_derivative(self, st: State) -> np.ndarray:
         """(3, n): ∂/∂θ of the root-rotation rows of −τ_gravity, for the joint coordinates.
 
@@ -453,7 +484,18 @@ class Statics:
         dxX = np.zeros((int(fixed.sum()), len(coords)))
         branch_cols, branch_rows = self._column_branches(mask, act, nx, nm, A.shape[0])
         root_grav = self._root_gravity_derivative(st) if branch_cols is not None else None
-        for group in self._perturbation_groups(coords):
+        groups = self._perturbation_groups(coords)
+        if branch_cols is not None:
+            # Root rotations in closed form (same conditions as the leg grouping): no evaluation.
+            for c in (3, 4, 5):
+                if c not in col:
+                    continue
+                dA, db = self._root_rotation_terms(st, mask, act, c, A.shape, nm)
+                j = col[c]
+                rhs[:nf, j] = -(dA[:, free].T @ nu)
+                rhs[nf:, j] = db - dA @ x  # bounds do not move: muscle lengths are unchanged
+            groups = [g for g in groups if not (len(g) == 1 and g[0] in (3, 4, 5))]
+        for group in groups:
             e = np.zeros(m.n)
             e[list(group)] = step
             stp = m.evaluate(m.integrate(q, e), bounds=False)
