@@ -605,7 +605,8 @@ class IK:
         it = 0
         all_tasks = self.tasks_for(target)
         task = all_tasks[0]
-        feet_tasks = [t for t in all_tasks if isinstance(t, (BodyFixed, SegmentPosition))]
+        # Convergence and drift are judged on the hard tasks; soft targets may stay unmet.
+        feet_tasks = [t for t in all_tasks if isinstance(t, BodyFixed)]
         for it in range(1, max_iter + 1):
             t0 = time.perf_counter()
             q, sr, ctx = self.step(target)
