@@ -244,3 +244,17 @@ def test_a_step_that_would_lift_the_toes_is_shortened_or_refused(model, monkeypa
     st = model.evaluate(q, bodies=("toes_r", "toes_l"))
     assert np.linalg.norm(st.body_pos["toes_r"] - ik.toes["r"][0]) <= IK.HARD_TOL
     assert "shortened" in sr.status or "refused" in sr.status
+
+
+def test_last_resort_polygon_counts_points_near_the_floor(model):
+    from muscleik.ik import SupportPolygon
+
+    ik = IK(model, IKConfig(criterion="min_norm"))
+    q = ik.q.copy()
+    q[2] += 0.004  # the whole body 4 mm up: no point is in contact, all are near the floor
+    ctx = ik.context(q)
+    assert not ctx.mask.any()
+    assert SupportPolygon().rows(ctx)[0].shape[0] == 0  # no contact set, no polygon
+    G, h = SupportPolygon(near=0.01).rows(ctx)
+    assert G.shape[1] == model.n and len(h) >= 4
+    assert (h > 0).all()  # the standing COM is inside the feet's hull

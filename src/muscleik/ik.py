@@ -224,12 +224,21 @@ class LoadedContactsStay:
 
 
 class SupportPolygon:
-    """Ground projection of the COM inside the convex hull of the points in contact (eq. 24)."""
+    """Ground projection of the COM inside the convex hull of the points in contact (eq. 24).
+
+    `near` (m): count every point within this height as support instead of the contact set.
+    The last-resort plan uses it: a heel a few millimetres up can be back on the floor within the
+    step, and the polygon of the current contacts alone would then throw the COM forward.
+    """
 
     name = "support polygon"
 
+    def __init__(self, near: float | None = None):
+        self.near = near
+
     def rows(self, ctx: StepContext):
-        pts = ctx.st.contact_pos[ctx.mask, :2]
+        mask = ctx.mask if self.near is None else ctx.st.contact_pos[:, 2] <= self.near
+        pts = ctx.st.contact_pos[mask, :2]
         if len(pts) < 3:
             return np.zeros((0, ctx.model.n)), np.zeros(0)
         hull = ConvexHull(pts)
@@ -388,8 +397,17 @@ def solve_step(ctx: StepContext, tasks: Sequence, constraints: Sequence) -> Step
     task_rows = [(t, *t.rows(ctx)) for t in tasks]
     con_rows = [(c, *c.rows(ctx)) for c in constraints]
 
+    relaxed_rows = None
+
     def attempt(scale: float, drop: set, soft_pelvis: bool):
-        Hs, f, A, bu, bl, sense, neq = stack_qp(H, lo, hi, task_rows, con_rows, scale, drop, soft_pelvis)
+        nonlocal relaxed_rows
+        rows = con_rows
+        if soft_pelvis:
+            if relaxed_rows is None:
+                relaxed_rows = [(c, *(SupportPolygon(near=0.01).rows(ctx) if isinstance(c, SupportPolygon) else (G, h)))
+                                for c, G, h in con_rows]
+            rows = relaxed_rows
+        Hs, f, A, bu, bl, sense, neq = stack_qp(H, lo, hi, task_rows, rows, scale, drop, soft_pelvis)
         x, _, flag, _ = daqp.solve(Hs, f, A, bu, bl, sense)
         if flag != 1:
             return None
