@@ -223,6 +223,16 @@ class LoadedContactsStay:
         return ctx.st.J_contact[loaded, 2, :], np.zeros(int(loaded.sum())) + 1e-7
 
 
+def _outside_polygon(st: State, mask: np.ndarray) -> float:
+    """How far (m) the COM's ground projection lies outside the hull of the points in `mask`
+    (0 inside; 1 m when fewer than three points carry the body)."""
+    pts = st.contact_pos[mask, :2]
+    if len(pts) < 3:
+        return 1.0
+    hull = ConvexHull(pts)
+    return max(0.0, float((hull.equations[:, :2] @ st.com[:2] + hull.equations[:, 2]).max()))
+
+
 class SupportPolygon:
     """Ground projection of the COM inside the convex hull of the points in contact (eq. 24).
 
@@ -582,16 +592,18 @@ class IK:
     def _checked(self, ctx: StepContext, sr: StepResult, goal) -> np.ndarray:
         """q ⊕ Δθ, shortened until the hard constraints still hold on the real (nonlinear) model.
 
-        The QP meets the toes task and the floor only to first order; a long step can leave the
-        toes millimetres off. Such a step is halved (up to 4 times) and otherwise not taken, so
-        the IK never returns a posture that breaks a hard constraint it did not break before.
+        The QP meets the toes task, the floor and the support polygon only to first order (and the
+        last-resort plan counts points near the floor as support); a step can leave the toes
+        millimetres off or the COM outside the polygon of the points really in contact. Such a
+        step is halved (up to 4 times) and otherwise not taken, so the IK never returns a posture
+        that breaks a hard constraint it did not break before.
         """
         feet = [t for t in self.tasks_for(goal) if isinstance(t, BodyFixed)]
 
         def violation(st: State) -> float:
             drift = max(t.error(st) for t in feet)
             below = max(0.0, -float(st.contact_pos[:, 2].min()) - (ctx.config.heel_pad if ctx.config.heel_spring > 0 else 0.0))
-            return max(drift, below)
+            return max(drift, below, _outside_polygon(st, self.statics.contact_mask(st, ctx.config.contact_tol)))
 
         before = violation(ctx.st)
         d = sr.dtheta
@@ -604,7 +616,7 @@ class IK:
                     sr.dtheta = d
                 return q
             d = 0.5 * d
-        sr.status = "step refused: it would break the toes or floor constraint"
+        sr.status = "step refused: it would break the toes, floor or support-polygon constraint"
         sr.dtheta = np.zeros_like(sr.dtheta)
         return self.q.copy()
 
