@@ -412,7 +412,9 @@ def solve_step(ctx: StepContext, tasks: Sequence, constraints: Sequence) -> Step
     def attempt(scale: float, drop: set, soft_pelvis: bool):
         nonlocal relaxed_rows
         rows = con_rows
-        if soft_pelvis:
+        # Near-floor points count as support in the last-resort plan only when a soft target
+        # (a heel marker in retargeting) can bring a lifted heel back down within the step.
+        if soft_pelvis and any(getattr(t, "soft", False) for t in tasks):
             if relaxed_rows is None:
                 relaxed_rows = [(c, *(SupportPolygon(near=0.01).rows(ctx) if isinstance(c, SupportPolygon) else (G, h)))
                                 for c, G, h in con_rows]
@@ -500,6 +502,7 @@ class IK:
         self.reset()
 
     _sens_cache = None
+    _last_eval = None
 
     def reset(self, q: np.ndarray | None = None) -> None:
         self._sens_cache = None
@@ -592,25 +595,35 @@ class IK:
     def _checked(self, ctx: StepContext, sr: StepResult, goal) -> np.ndarray:
         """q ⊕ Δθ, shortened until the hard constraints still hold on the real (nonlinear) model.
 
-        The QP meets the toes task, the floor and the support polygon only to first order (and the
-        last-resort plan counts points near the floor as support); a step can leave the toes
-        millimetres off or the COM outside the polygon of the points really in contact. Such a
-        step is halved (up to 4 times) and otherwise not taken, so the IK never returns a posture
-        that breaks a hard constraint it did not break before.
+        The QP meets the toes task and the floor only to first order (and the last-resort plan
+        counts points near the floor as support); a step can leave the toes millimetres off, a
+        point below the floor, or (last-resort plan) the COM outside the polygon of the points
+        really in contact. Such a step is halved (up to 4 times) and otherwise not taken.
         """
         feet = [t for t in self.tasks_for(goal) if isinstance(t, BodyFixed)]
+
+        # The polygon is checked after the last-resort plan only: that plan counts points near the
+        # floor as support, so its step must be shown to leave the COM over real contacts. A step
+        # of the other plans keeps the COM inside the polygon of the contacts it started from; a
+        # heel it lifts leaves that set, and the next iterations move the COM over the rest.
+        check_polygon = sr.soft_pelvis
 
         def violation(st: State) -> float:
             drift = max(t.error(st) for t in feet)
             below = max(0.0, -float(st.contact_pos[:, 2].min()) - (ctx.config.heel_pad if ctx.config.heel_spring > 0 else 0.0))
-            return max(drift, below, _outside_polygon(st, self.statics.contact_mask(st, ctx.config.contact_tol)))
+            out = _outside_polygon(st, self.statics.contact_mask(st, ctx.config.contact_tol)) if check_polygon else 0.0
+            return max(drift, below, out)
 
-        before = violation(ctx.st)
+        before = None  # computed only when a step is not plainly within tolerance
         d = sr.dtheta
         for _ in range(5):
             q = self.model.integrate(self.q, d)
-            after = violation(self.model.evaluate(q, bodies=self._bodies(), bounds=False))
-            if after <= max(before, self.HARD_TOL):
+            st_new = self.model.evaluate(q, bodies=self._bodies(), bounds=False)
+            after = violation(st_new)
+            if after > self.HARD_TOL and before is None:
+                before = violation(ctx.st)
+            if after <= max(before or 0.0, self.HARD_TOL):
+                self._last_eval = (q, st_new)  # solve() reuses it for its stopping test
                 if d is not sr.dtheta:
                     sr.status += "; step shortened to keep the hard constraints"
                     sr.dtheta = d
@@ -646,9 +659,13 @@ class IK:
             status = sr.status
             if sr.status == "no feasible step":
                 break
-            st_it = self.model.evaluate(self.q, bodies=self._bodies())
+            last = self._last_eval
+            st_it = last[1] if last is not None and last[0] is self.q else self.model.evaluate(self.q, bodies=self._bodies())
             err = max([task.error(st_it)] + [t.error(st_it) for t in feet_tasks])
-            if err < tol and moved < 1e-3:
+            # Converged only with the COM over the points really in contact: a step that lifted a
+            # heel leaves the COM to be brought over the rest by the next iterations.
+            outside = _outside_polygon(st_it, self.statics.contact_mask(st_it, self.config.contact_tol))
+            if err < tol and moved < 1e-3 and outside <= 1e-4:
                 break
             if moved < 1e-7:
                 break
@@ -656,7 +673,10 @@ class IK:
         res = self.statics.solve(st, self.statics.contact_mask(st, self.config.contact_tol))
         perr = task.error(st)
         drift = max(t.error(st) for t in feet_tasks)
-        if perr > 1e-3 and "not met" not in status:
+        outside = _outside_polygon(st, self.statics.contact_mask(st, self.config.contact_tol))
+        if outside > self.HARD_TOL:
+            status = f"COM {outside * 1000:.0f} mm outside the support polygon"
+        elif perr > 1e-3 and "not met" not in status:
             status = f"pelvis task not met ({perr * 1000:.1f} mm short)"
         elif perr <= 1e-3 and drift <= 1e-3 and (res is None or res.feasible):
             # The targets are met within 1 mm at a statically feasible posture: whatever fallback
