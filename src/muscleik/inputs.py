@@ -303,7 +303,18 @@ class GamepadMapper:
         return Targets(pelvis_offset=self.offset.copy(), stamp=t, enable=self.enabled, estop=self.estop)
 
 
-class GamepadSource:
+class _ThreadedSource:
+    """A device read by a reader thread into a mapper; `read()` returns None once the thread
+    has stopped (device gone), so the loop's watchdog holds, then parks."""
+
+    def read(self) -> Targets | None:
+        if not self._alive:
+            return None
+        with self._lock:
+            return self.mapper.targets(self.clock())
+
+
+class GamepadSource(_ThreadedSource):
     """A gamepad read by python-evdev in a daemon thread. `read()` returns None once the device
     is gone (so the loop's watchdog holds, then parks)."""
 
@@ -349,11 +360,6 @@ class GamepadSource:
         finally:
             self._alive = False
 
-    def read(self) -> Targets | None:
-        if not self._alive:
-            return None
-        with self._lock:
-            return self.mapper.targets(self.clock())
 
     def close(self) -> None:
         try:
@@ -465,7 +471,7 @@ class SpaceMouseMapper(GamepadMapper):
             self.enabled = self.sm.enable_button < len(buttons) and bool(buttons[self.sm.enable_button])
 
 
-class SpaceMouseSource:
+class SpaceMouseSource(_ThreadedSource):
     """A 3D mouse read by the optional `pyspacemouse` library in a daemon thread (≈ 100 Hz)."""
 
     def __init__(self, mapping: SpaceMouseMapping = SpaceMouseMapping(), clock: Clock = time.monotonic):
@@ -497,11 +503,6 @@ class SpaceMouseSource:
         finally:
             self._alive = False
 
-    def read(self) -> Targets | None:
-        if not self._alive:
-            return None
-        with self._lock:
-            return self.mapper.targets(self.clock())
 
     def close(self) -> None:
         self._alive = False
