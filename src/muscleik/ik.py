@@ -504,6 +504,14 @@ class IK:
     _sens_cache = None
     _last_eval = None
 
+    def current_state(self) -> State:
+        """Geometry at the current posture (bodies, contacts, COM; no force bounds), reusing the
+        evaluation the last step's check made when the posture is that step's result."""
+        last = self._last_eval
+        if last is not None and last[0] is self.q:
+            return last[1]
+        return self.model.evaluate(self.q, bodies=self._bodies(), bounds=False)
+
     def reset(self, q: np.ndarray | None = None) -> None:
         self._sens_cache = None
         self.q = (self.q0 if q is None else np.asarray(q, float)).copy()
@@ -579,20 +587,21 @@ class IK:
     def step(self, pelvis_target) -> tuple[np.ndarray, StepResult, StepContext]:
         """One IK step from the current posture toward a `Goal` or pelvis target (world, m)."""
         ctx = self.context(self.q)
+        tasks = self.tasks_for(pelvis_target)
         if self.config.criterion == "muscle" and ctx.dfdq is None:
             # Infeasible statics: no gradient of the muscle forces; fall back to the minimum-norm
             # step for this step only, and say so.
             ctx = replace(ctx, config=replace(self.config, criterion="min_norm"))
-            sr = solve_step(ctx, self.tasks_for(pelvis_target), [FloorContact(), SupportPolygon()])
+            sr = solve_step(ctx, tasks, [FloorContact(), SupportPolygon()])
             sr.status = "statics infeasible (" + (ctx.statics.status if ctx.statics else "?") + "); min_norm step"
         else:
-            sr = solve_step(ctx, self.tasks_for(pelvis_target), self.constraints())
-        q = self._checked(ctx, sr, pelvis_target)
+            sr = solve_step(ctx, tasks, self.constraints())
+        q = self._checked(ctx, sr, tasks)
         return q, sr, ctx
 
     HARD_TOL = 1e-3  # m: toes off their pose / a point below the floor beyond this is refused
 
-    def _checked(self, ctx: StepContext, sr: StepResult, goal) -> np.ndarray:
+    def _checked(self, ctx: StepContext, sr: StepResult, tasks: Sequence) -> np.ndarray:
         """q ⊕ Δθ, shortened until the hard constraints still hold on the real (nonlinear) model.
 
         The QP meets the toes task and the floor only to first order (and the last-resort plan
@@ -600,7 +609,7 @@ class IK:
         point below the floor, or (last-resort plan) the COM outside the polygon of the points
         really in contact. Such a step is halved (up to 4 times) and otherwise not taken.
         """
-        feet = [t for t in self.tasks_for(goal) if isinstance(t, BodyFixed)]
+        feet = [t for t in tasks if isinstance(t, BodyFixed)]
 
         # The polygon is checked after the last-resort plan only: that plan counts points near the
         # floor as support, so its step must be shown to leave the COM over real contacts. A step
@@ -659,8 +668,7 @@ class IK:
             status = sr.status
             if sr.status == "no feasible step":
                 break
-            last = self._last_eval
-            st_it = last[1] if last is not None and last[0] is self.q else self.model.evaluate(self.q, bodies=self._bodies())
+            st_it = self.current_state()
             err = max([task.error(st_it)] + [t.error(st_it) for t in feet_tasks])
             # Converged only with the COM over the points really in contact: a step that lifted a
             # heel leaves the COM to be brought over the rest by the next iterations.

@@ -48,31 +48,34 @@ class Load:
     force: tuple[float, float, float] | None = None
     point: tuple[float, float, float] | None = None
 
+    @staticmethod
+    def _split(text: str, what: str, form: str) -> tuple[str, str]:
+        if "=" not in text:
+            raise ModelError(f"{what} {text!r}: expected {form}")
+        seg, value = text.split("=", 1)
+        return seg.strip(), value
+
     @classmethod
     def parse_force(cls, text: str) -> "Load":
         """Parse `SEGMENT=FX,FY,FZ` (newtons, world frame; e.g. `pelvis=0,0,-100`)."""
-        if "=" not in text:
-            raise ModelError(f"force {text!r}: expected SEGMENT=FX,FY,FZ (N), e.g. pelvis=0,0,-100")
-        seg, vec = text.split("=", 1)
+        seg, vec = cls._split(text, "force", "SEGMENT=FX,FY,FZ (N), e.g. pelvis=0,0,-100")
         try:
             f = tuple(float(v) for v in vec.split(","))
         except ValueError:
             raise ModelError(f"force {text!r}: {vec!r} is not three numbers (N)") from None
         if len(f) != 3:
             raise ModelError(f"force {text!r}: expected three components FX,FY,FZ, got {len(f)}")
-        return cls(seg.strip(), 0.0, f)
+        return cls(seg, 0.0, f)
 
     @classmethod
     def parse(cls, text: str) -> "Load":
         """Parse `SEGMENT=KG` (e.g. `chest=40`)."""
-        if "=" not in text:
-            raise ModelError(f"load {text!r}: expected SEGMENT=KG, e.g. chest=40")
-        seg, kg = text.split("=", 1)
+        seg, kg = cls._split(text, "load", "SEGMENT=KG, e.g. chest=40")
         try:
             mass = float(kg)
         except ValueError:
             raise ModelError(f"load {text!r}: {kg!r} is not a number of kilograms") from None
-        return cls(seg.strip(), mass)
+        return cls(seg, mass)
 
 
 # Segment aliases of the default model: name -> (body, site giving the load point or None).
@@ -350,6 +353,7 @@ class Model:
                 raise ModelError(f"load on {ld.segment!r}: force must be three finite numbers (N)")
             terms.append((bid, local, float(ld.mass), force))
         self.loads = tuple(loads)
+        self._standing: dict = {}  # the COM, and so the standing posture, depends on the loads
         self._load_terms = terms
 
     @property
@@ -511,6 +515,17 @@ class Model:
     # ------------------------------------------------------------------ default postures
     def standing_posture(self, knee: float = 0.26, com_ahead_of_ankle: float = 0.03) -> np.ndarray:
         """Symmetric standing posture, feet flat on the floor (z = 0), facing +x.
+
+        Solved once per (knee, COM offset, loads) and then returned as a copy: the IK, the
+        statics and the experiments all start from it.
+        """
+        key = (knee, com_ahead_of_ankle)
+        if key not in self._standing:
+            self._standing[key] = self._solve_standing(knee, com_ahead_of_ankle)
+        return self._standing[key].copy()
+
+    def _solve_standing(self, knee: float, com_ahead_of_ankle: float) -> np.ndarray:
+        """See `standing_posture`.
 
         Knees bent by `knee` rad (fully straight knees make a downward pelvis move singular);
         hip flexion and ankle angle are solved so that both feet stay flat at their reference

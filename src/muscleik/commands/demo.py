@@ -41,8 +41,8 @@ class _HeelWatch:
         self._t0 = time.monotonic()
 
     def _note(self):
-        st = self.solver.model.evaluate(self.solver.ik.q)
-        z = st.contact_pos[:, 2]
+        # The IK has just evaluated its new posture (its step check); no second evaluation here.
+        z = self.solver.ik.current_state().contact_pos[:, 2]
         self.heel.append((time.monotonic() - self._t0, float(z[self._heel_idx["l"]].max()),
                           float(z[self._heel_idx["r"]].max())))
 
