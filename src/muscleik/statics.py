@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import daqp
 import mujoco
@@ -77,6 +78,62 @@ class StaticsResult:
     def top_muscles(self, model: Model, count: int = 10) -> dict[str, float]:
         order = np.argsort(-self.forces)[:count]
         return {model.muscle_names[i]: float(self.forces[i]) for i in order}
+
+
+@dataclass
+class ProblemDerivatives:
+    """∂/∂θ of the active system of one static optimisation (interface of ∂f/∂θ and ∇E).
+
+    The active system: rows = the equality rows (equilibrium) then the active inequality rows
+    (heel-pad capacity), nx unknowns (muscle tensions, then contact pyramid weights). For each
+    differentiated coordinate c = coords[j]: dA[j] = ∂A/∂θ_c, db[j] = ∂b/∂θ_c, and dbound[j] =
+    ∂(value of the active bound)/∂θ_c for the unknowns at a bound (0 for the free ones).
+    Units: A in m (moment arms) or 1 (contact rows), b in N·m or N, bounds in N; per rad or m.
+    """
+
+    coords: list
+    A: np.ndarray  # (rows, nx) active system at q
+    b: np.ndarray  # (rows,)
+    x: np.ndarray  # (nx,) solution
+    fixed: np.ndarray  # (nx,) bool: unknown at an active bound
+    at_lower: np.ndarray  # (nx,) bool: ... at its lower bound
+    n_muscles: int
+    hessian: np.ndarray  # (nx,) diagonal of the QP's Hessian
+    dA: np.ndarray  # (len(coords), rows, nx)
+    db: np.ndarray  # (len(coords), rows)
+    dbound: np.ndarray  # (len(coords), nx)
+
+    def multipliers(self) -> np.ndarray:
+        """Equality multipliers ν of the active rows, from stationarity on the free unknowns:
+        H_F x_F + A_Fᵀ ν = 0 (the QP has no linear term)."""
+        free = ~self.fixed
+        return np.linalg.lstsq(self.A[:, free].T, -self.hessian[free] * self.x[free], rcond=None)[0]
+
+    def solve_kkt(self, nu: np.ndarray | None = None) -> np.ndarray:
+        """∂x/∂θ (nx, len(coords)) by implicit differentiation of the KKT system, active set fixed."""
+        free = ~self.fixed
+        fixed = self.fixed
+        if nu is None:
+            nu = self.multipliers()
+        A, x, h = self.A, self.x, self.hessian
+        nf, ne = int(free.sum()), A.shape[0]
+        Af = A[:, free]
+        K = np.zeros((nf + ne, nf + ne))
+        K[:nf, :nf] = np.diag(h[free])
+        K[:nf, nf:] = Af.T
+        K[nf:, :nf] = Af
+        dA, dxX = self.dA, self.dbound[:, fixed]  # (nc, rows, nx), (nc, nfixed)
+        rhs = np.empty((nf + ne, len(self.coords)))
+        rhs[:nf] = -np.einsum("jrf,r->fj", dA[:, :, free], nu)
+        rhs[nf:] = (self.db - dA @ x - dxX @ A[:, fixed].T).T
+        try:
+            sol = np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:
+            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+        dx = np.zeros((len(x), len(self.coords)))
+        dx[free] = sol[:nf]
+        dx[fixed] = dxX.T
+        return dx
 
 
 class Statics:
@@ -435,23 +492,24 @@ class Statics:
         g = np.array([0.0, 0.0, -GRAVITY])
         return -(R.reshape(3, 3).T @ np.cross(st.total_mass * st.J_com.T, g).T)
 
-    def sensitivity(self, q: np.ndarray, res: StaticsResult, st: State | None = None, *,
-                    step: float = 1e-6, coords: np.ndarray | None = None, full: bool = False):
-        """∂f/∂θ (m × n) at posture q for the solution `res`, active set and contact set fixed.
+    def problem_derivatives(self, q: np.ndarray, res: StaticsResult, st: State | None = None,
+                            coords: Sequence[int] | None = None, *, step: float = 1e-6) -> ProblemDerivatives:
+        """∂/∂θ of the active system of `res` at posture q (see `ProblemDerivatives`).
 
-        Implicit differentiation of the KKT conditions of the QP; the model derivatives are
-        forward differences of the model quantities with step `step` (rad or m). Root
-        translations have zero derivative (nothing in the problem depends on them) and are
-        skipped. `full=True` also returns ∂x/∂θ of all unknowns (muscles, then contact β).
+        The active system is the equality rows followed by the active inequality rows (heel-pad
+        capacity), in that order; the unknowns at an active bound are marked `fixed`. The model
+        derivatives are forward differences of the model quantities with step `step` (rad or m);
+        root rotations (contact model, legs independent) are in closed form. Root translations
+        have zero derivative (nothing in the problem depends on them) and are skipped by
+        default. The bounds' derivatives ∂f_bound/∂θ = f_bound'(L)·∂L/∂θ are analytic.
         """
         if not res.feasible:
-            raise StaticsError("no sensitivity at an infeasible posture: " + res.status)
+            raise StaticsError("no derivatives at an infeasible posture: " + res.status)
         m = self.model
         if st is None:
             st = m.evaluate(q)
         mask = res.contact_mask
         A, b, lower, upper, rows, nm = self.problem(st, mask)
-        x = res.x
         nx = A.shape[1]
         C, dvec = self._ineq(st, mask, nx, nm)
         act = (res.sense[nx + A.shape[0]:] & _ACTIVE).astype(bool) if len(dvec) else np.zeros(0, bool)
@@ -465,35 +523,24 @@ class Statics:
         at_lower[:nm] = res.active_lower
         if self.ground == "contact":
             at_lower[nm:] = fixed[nm:]
-        free = ~fixed
-        h = self._hessian(nx, nm)
-        Af = A[:, free]
-        # Equality multipliers from stationarity on the free variables: H_F x_F + A_Fᵀ ν = 0.
-        nu = np.linalg.lstsq(Af.T, -h[free] * x[free], rcond=None)[0]
-        nf = int(free.sum())
-        ne = A.shape[0]
-        K = np.zeros((nf + ne, nf + ne))
-        K[:nf, :nf] = np.diag(h[free])
-        K[:nf, nf:] = Af.T
-        K[nf:, :nf] = Af
         if coords is None:
             coords = np.arange(3 if m.has_root else 0, m.n)
-        coords = list(coords)
+        coords = [int(c) for c in coords]
         col = {c: j for j, c in enumerate(coords)}
-        rhs = np.zeros((nf + ne, len(coords)))
-        dxX = np.zeros((int(fixed.sum()), len(coords)))
-        branch_cols, branch_rows = self._column_branches(mask, act, nx, nm, A.shape[0])
+        nc, nr = len(coords), A.shape[0]
+        dA_out = np.zeros((nc, nr, nx))
+        db_out = np.zeros((nc, nr))
+        dbound_out = np.zeros((nc, nx))
+        branch_cols, branch_rows = self._column_branches(mask, act, nx, nm, nr)
         root_grav = self._root_gravity_derivative(st) if branch_cols is not None else None
         groups = self._perturbation_groups(coords)
         if branch_cols is not None:
             # Root rotations in closed form (same conditions as the leg grouping): no evaluation.
+            # Their bounds do not move: muscle lengths are unchanged by a rigid turn.
             for c in (3, 4, 5):
                 if c not in col:
                     continue
-                dA, db = self._root_rotation_terms(st, mask, act, c, A.shape, nm)
-                j = col[c]
-                rhs[:nf, j] = -(dA[:, free].T @ nu)
-                rhs[nf:, j] = db - dA @ x  # bounds do not move: muscle lengths are unchanged
+                dA_out[col[c]], db_out[col[c]] = self._root_rotation_terms(st, mask, act, c, A.shape, nm)
             groups = [g for g in groups if not (len(g) == 1 and g[0] in (3, 4, 5))]
         for group in groups:
             e = np.zeros(m.n)
@@ -514,27 +561,39 @@ class Statics:
             for c in group:
                 j = col[c]
                 if len(group) == 1:
-                    dA, db, dbound = dA_all, db_all, dbound_all
+                    dA_out[j], db_out[j], dbound_out[j] = dA_all, db_all, dbound_all
                 else:
                     # Each coordinate of the group owns the columns/rows of its own leg.
                     br = self._branch[c]
                     cm = branch_cols == br
-                    dA = np.where(cm[None, :], dA_all, 0.0)
-                    dbound = np.where(cm, dbound_all, 0.0)
+                    dA_out[j] = np.where(cm[None, :], dA_all, 0.0)
+                    dbound_out[j] = np.where(cm, dbound_all, 0.0)
                     db = np.where(branch_rows == br, db_all, 0.0)
                     db[3:6] = root_grav[:, c]
-                dxX[:, j] = dbound[fixed]
-                rhs[:nf, j] = -(dA[:, free].T @ nu)
-                rhs[nf:, j] = db - dA @ x - A[:, fixed] @ dxX[:, j]
-        try:
-            sol = np.linalg.solve(K, rhs)
-        except np.linalg.LinAlgError:
-            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
-        dx = np.zeros((nx, len(coords)))
-        dx[free] = sol[:nf]
-        dx[fixed] = dxX
-        out = np.zeros((nx, m.n))
-        out[:, coords] = dx
+                    db_out[j] = db
+        return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
+                                  n_muscles=nm, hessian=self._hessian(nx, nm), dA=dA_out, db=db_out,
+                                  dbound=dbound_out)
+
+    def sensitivity(self, q: np.ndarray, res: StaticsResult, st: State | None = None, *,
+                    step: float = 1e-6, coords: np.ndarray | None = None, full: bool = False,
+                    derivs: ProblemDerivatives | None = None):
+        """∂f/∂θ (m × n) at posture q for the solution `res`, active set and contact set fixed.
+
+        Implicit differentiation of the KKT conditions of the QP with the model derivatives of
+        `problem_derivatives` (pass `derivs` to reuse ones already computed; `step` and `coords`
+        are then ignored). Columns of coordinates not differentiated are zero. `full=True` also
+        returns ∂x/∂θ of all unknowns (muscles, then contact β).
+        """
+        if not res.feasible:
+            raise StaticsError("no sensitivity at an infeasible posture: " + res.status)
+        m = self.model
+        if derivs is None:
+            derivs = self.problem_derivatives(q, res, st, coords, step=step)
+        dx = derivs.solve_kkt()
+        out = np.zeros((dx.shape[0], m.n))
+        out[:, derivs.coords] = dx
+        nm = derivs.n_muscles
         if full:
             # Also ∂x/∂θ for every QP unknown (the contact pyramid weights β after the muscles).
             return out[:nm], out
