@@ -5,8 +5,12 @@ for skeletons, each joint's world rotation. Gaps (NaN, or C3D's invalid/zero poi
 by linear interpolation when short and flagged when long; a gap is never read as zero.
 
 BVH goes through `pybvh` (hierarchy, per-joint channel orders, degrees, forward kinematics; it
-reports hierarchy errors with line numbers); C3D through `ezc3d`. TRC is a plain text table
-with no maintained reader, so it is parsed here.
+reports hierarchy errors with line numbers); C3D through `ezc3d`. TRC is parsed here: the one
+maintained Python reader that handles it (pyomeca) reads it through its generic CSV reader with
+fixed header rows, so the rate and units of the header are not taken from the file, and it brings
+xarray and pandas along; OpenSim's own files need a reader that tolerates what OpenSim's C++
+reader tolerates (empty fields between header values, padded numbers, trailing tabs, frame
+numbers that do not start at 1). The OpenSim storage format (.mot/.sto) is in `storage.py`.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ class Clip:
     rotation relative to the rest pose (BVH only). rate: frames per second. filled: name -> (T,)
     True where a short gap was interpolated; held: name -> (T,) True where a gap was too long to
     interpolate or at an end (values there come from the neighbouring valid frames and the
-    retargeting flags those frames).
+    retargeting flags those frames). t0: the file's time of the first frame (s).
     """
 
     name: str
@@ -48,6 +52,7 @@ class Clip:
     filled: dict[str, np.ndarray] = field(default_factory=dict)
     held: dict[str, np.ndarray] = field(default_factory=dict)
     units: str = "m"
+    t0: float = 0.0  # s, the file's time of the first frame (force plates and references use it)
 
     @property
     def n_frames(self) -> int:
@@ -55,6 +60,7 @@ class Clip:
 
     @property
     def times(self) -> np.ndarray:
+        """Clip time of each frame from 0 (s); add `t0` for the file's own time base."""
         return np.arange(self.n_frames) / self.rate
 
 
@@ -180,23 +186,33 @@ def read_bvh(path: str | Path, *, scale: float = 0.01) -> Clip:
 
 
 # =========================================================================== TRC
+def _fields(line: str) -> list[str]:
+    """Tab-separated fields with surrounding blanks removed and empty fields dropped: OpenSim
+    writes header values padded with spaces and, in some files, separated by two tabs."""
+    return [f.strip() for f in line.split("\t") if f.strip()]
+
+
 def read_trc(path: str | Path, *, scale: float | None = None) -> Clip:
     """An OpenSim TRC marker file (tab-separated; units and rate from the header; empty fields
-    are gaps)."""
+    are gaps; `Clip.t0` is the Time of the first frame)."""
     path = Path(path)
     lines = path.read_text(errors="replace").splitlines()
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
         raise MocapError(f"{path}:1: not a TRC file (expected a 'PathFileType' first line)")
-    keys, vals = lines[1].split("\t"), lines[2].split("\t")
-    header = {k.strip(): v.strip() for k, v in zip(keys, vals)}
+    keys, vals = _fields(lines[1]), _fields(lines[2])
+    if len(keys) != len(vals):
+        raise MocapError(f"{path}:3: {len(vals)} header values for the {len(keys)} names on line 2 "
+                         f"({', '.join(keys)}): fill in the missing value(s)")
+    header = dict(zip(keys, vals))
     for need in ("DataRate", "NumFrames", "NumMarkers", "Units"):
         if need not in header:
             raise MocapError(f"{path}:2: header lacks {need}")
     try:
         rate = float(header["DataRate"])
-        n_frames, n_markers = int(header["NumFrames"]), int(header["NumMarkers"])
+        n_frames, n_markers = int(float(header["NumFrames"])), int(float(header["NumMarkers"]))
     except ValueError:
-        raise MocapError(f"{path}:3: DataRate/NumFrames/NumMarkers must be numbers") from None
+        raise MocapError(f"{path}:3: DataRate/NumFrames/NumMarkers must be numbers, got "
+                         f"{header['DataRate']!r}, {header['NumFrames']!r}, {header['NumMarkers']!r}") from None
     if not rate > 0:
         raise MocapError(f"{path}:3: DataRate must be > 0, got {header['DataRate']}")
     unit = header["Units"].lower()
@@ -213,18 +229,24 @@ def read_trc(path: str | Path, *, scale: float | None = None) -> Clip:
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise MocapError(f"{path}:4: duplicate marker names {dup}")
-    data = []
+    data, times = [], []
+    width = 2 + 3 * n_markers
     for k in range(5, len(lines)):
         raw = lines[k]
         if not raw.strip():
             continue
         fields = raw.split("\t")
-        if len(fields) > 2 + 3 * n_markers and not any(f.strip() for f in fields[2 + 3 * n_markers:]):
-            fields = fields[: 2 + 3 * n_markers]
-        if len(fields) < 2 + 3 * n_markers:
-            fields += [""] * (2 + 3 * n_markers - len(fields))  # trailing empty fields: gaps
-        if len(fields) != 2 + 3 * n_markers:
-            raise MocapError(f"{path}:{k + 1}: {len(fields)} fields, expected {2 + 3 * n_markers}")
+        if len(fields) > width and not any(f.strip() for f in fields[width:]):
+            fields = fields[:width]
+        if len(fields) < width:
+            fields += [""] * (width - len(fields))  # trailing empty fields: gaps
+        if len(fields) != width:
+            raise MocapError(f"{path}:{k + 1}: {len(fields)} fields, expected {width} "
+                             f"(Frame#, Time and X/Y/Z of {n_markers} markers)")
+        try:
+            times.append(float(fields[1]))
+        except ValueError:
+            raise MocapError(f"{path}:{k + 1}: Time {fields[1].strip()!r} is not a number") from None
         row = []
         for j, f in enumerate(fields[2:]):
             f = f.strip()
@@ -237,10 +259,12 @@ def read_trc(path: str | Path, *, scale: float | None = None) -> Clip:
                 raise MocapError(f"{path}:{k + 1}: marker {names[j // 3]} value {f!r} is not a number") from None
         data.append(row)
     if len(data) != n_frames:
-        raise MocapError(f"{path}: {len(data)} data rows, header says NumFrames {n_frames}")
+        raise MocapError(f"{path}: {len(data)} data rows, header says NumFrames {n_frames} "
+                         "(correct NumFrames on line 3, or the file is truncated)")
     arr = np.asarray(data, float).reshape(n_frames, n_markers, 3) * scale
     points = {n: arr[:, j, :].copy() for j, n in enumerate(names)}
-    return Clip(path.stem, str(path), "markers", rate, points, units=unit)
+    t0 = times[0] if times and math.isfinite(times[0]) else 0.0
+    return Clip(path.stem, str(path), "markers", rate, points, units=unit, t0=t0)
 
 
 def write_trc(path: str | Path, points: dict[str, np.ndarray], rate: float, units: str = "mm") -> None:
