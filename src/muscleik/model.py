@@ -23,6 +23,7 @@ from typing import Iterable, Sequence
 import mujoco
 import numpy as np
 
+from muscleik.kinematics import KinematicDerivatives, KinematicTerms, dof_ancestry, point_dofs
 from muscleik.muscles import MuscleParams, force_bounds
 
 GRAVITY = 9.81
@@ -116,6 +117,13 @@ class State:
     body_pos: dict = field(default_factory=dict)  # name -> (3,)
     body_mat: dict = field(default_factory=dict)  # name -> (3,3)
     J_body: dict = field(default_factory=dict)  # name -> (6, n) [linear; angular] at body origin
+    kinematic_terms: KinematicTerms | None = None  # what the second derivatives need
+
+    def kinematic_derivatives(self) -> KinematicDerivatives:
+        """∂J_contact/∂θ and ∂τ_gravity/∂θ at this posture, from this evaluation (no MuJoCo call)."""
+        if self.kinematic_terms is None:
+            raise ModelError("this state was evaluated without its kinematic terms")
+        return KinematicDerivatives.from_terms(self.kinematic_terms)
 
     @property
     def tau_required(self) -> np.ndarray:
@@ -225,6 +233,11 @@ class Model:
         self.upper = np.full(self.n, np.inf)
         self.set_joint_limits(self.joint_limits)
         self.index = {name: k for k, name in enumerate(self.coord_names)}
+        self._dof_anc = dof_ancestry(m.dof_parentid, (3, 4, 5) if self.has_root else ())
+        dof_body = m.dof_bodyid
+        self._dof_mass = m.body_subtreemass[dof_body].copy()
+        self._dof_body = dof_body.copy()
+        self._dof_tree_root = m.body_rootid[dof_body].copy()
 
     def set_joint_limits(self, on: bool) -> None:
         """Keep (True) or switch off (False) the model's hard joint ranges."""
@@ -353,6 +366,12 @@ class Model:
                 raise ModelError(f"load on {ld.segment!r}: force must be three finite numbers (N)")
             terms.append((bid, local, float(ld.mass), force))
         self.loads = tuple(loads)
+        bodies = np.array([c.body for c in self.contacts] + [t[0] for t in terms], int)
+        m = self.m
+        self._point_dofs = point_dofs(bodies, m.body_parentid, m.body_dofadr, m.body_dofnum, m.nv)
+        anc = np.zeros((m.nv + 1, m.nv + 1), bool)
+        anc[: m.nv, : m.nv] = self._dof_anc
+        self._point_anc = anc[self._point_dofs[:, :, None], self._point_dofs[:, None, :]]
         self._standing: dict = {}  # the COM, and so the standing posture, depends on the loads
         self._load_terms = terms
 
@@ -385,6 +404,18 @@ class Model:
             c = self._dep_coef
             G[self._dep_dof, self._dep_col] = c[:, 1] + x * (2 * c[:, 2] + x * (3 * c[:, 3] + x * 4 * c[:, 4]))
         return G
+
+    def coupling_curvature(self, q: np.ndarray) -> np.ndarray:
+        """(nv × n) second derivative of each dependent dof in its master coordinate at q.
+
+        ∂G[dof, a]/∂θ_c is this for c = a (a dependent follows one master) and 0 otherwise.
+        """
+        C = np.zeros((self.m.nv, self.n))
+        if len(self._dep_adr):
+            x = q[self.nq_root + self._dep_col - self.n_root] - self.m.qpos0[self._dep_madr]
+            c = self._dep_coef
+            C[self._dep_dof, self._dep_col] = 2 * c[:, 2] + x * (6 * c[:, 3] + x * 12 * c[:, 4])
+        return C
 
     def integrate(self, q: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
         """q ⊕ Δθ: root translation in world, root rotation in the local frame, joints added."""
@@ -470,9 +501,13 @@ class Model:
         Jcom_sum = M * Jc
         tau = M * (Jc.T @ gvec)
         mass = M
+        load_J, load_w, load_F = [], [], []
         for bid, local, lm, force in self._load_terms:
             p = d.xpos[bid] + d.xmat[bid].reshape(3, 3) @ local
-            mujoco.mj_jac(m, d, self._jac, None, p, bid)
+            mujoco.mj_jac(m, d, self._jac, self._jacr, p, bid)
+            load_J.append(self._jac.copy())
+            load_w.append(self._jacr.copy())
+            load_F.append(lm * gvec + force)
             Jp = self._jac @ G
             tau += Jp.T @ (lm * gvec + force)
             com_sum += lm * p
@@ -496,12 +531,28 @@ class Model:
             S[:, 1, 0], S[:, 1, 2] = -r[:, 2], r[:, 0]
             S[:, 2, 0], S[:, 2, 1] = r[:, 1], -r[:, 0]
             Jcon = JbG[:, :3] + S @ JbG[:, 3:]
+            Jfull = Jb[self._contact_slot]
+            w_pts = Jfull[:, 3:]
+            J_pts = Jfull[:, :3] + S @ w_pts
         else:
             cpos = np.zeros((0, 3))
             Jcon = np.zeros((0, 3, self.n))
+            J_pts = w_pts = np.zeros((0, 3, m.nv))
+        # Second-order terms (see muscleik.kinematics): dof axes and the subtree moments V_j.
+        axes = d.cdof[:, :3].T.copy()
+        cdof_lin = d.cdof[:, 3:]
+        off = d.subtree_com[self._dof_body] - d.subtree_com[self._dof_tree_root]
+        V = (self._dof_mass[:, None] * (cdof_lin + np.cross(d.cdof[:, :3], off))).T
+        if load_J:
+            J_pts = np.concatenate([J_pts, np.array(load_J)])
+            w_pts = np.concatenate([w_pts, np.array(load_w)])
+        kin = KinematicTerms(G=G, curvature=self.coupling_curvature(q), axes=axes, V=V, anc=self._dof_anc,
+                             J_points=J_pts, w_points=w_pts, n_contacts=k,
+                             load_wrench=np.array(load_F).reshape(-1, 3), gravity=gvec,
+                             point_dofs=self._point_dofs, point_anc=self._point_anc)
         st = State(q=q.copy(), qpos=qpos, G=G, length=length, B=B, f_min=f_min, f_max=f_max,
                    df_min_dL=dmin, df_max_dL=dmax, com=com_sum / mass, J_com=Jcom_sum / mass,
-                   total_mass=mass, tau_gravity=tau, contact_pos=cpos, J_contact=Jcon)
+                   total_mass=mass, tau_gravity=tau, contact_pos=cpos, J_contact=Jcon, kinematic_terms=kin)
         for name in bodies:
             bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
             if bid < 0:
