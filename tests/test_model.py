@@ -127,21 +127,132 @@ def test_bad_input_gives_clear_errors(model, stand):
         Model("no/such/model.xml")
 
 
-def test_trunk_variant_adds_a_lumbar_joint_held_by_two_muscles():
-    from muscleik.model import TRUNK_JOINT
+@pytest.fixture(scope="module")
+def abdomen():
+    return Model("myolegs_abdomen")
+
+
+def _trunk_variant_with_a_forward_axis():
+    """MyoLeg with a hinge at the sacrum about the model's forward axis, named as a flexion (the
+    mistake of an earlier hand-made variant): the geometry must classify it as bending."""
+    from myo_sim.build.compose import build_spec
+
+    spec = build_spec("myolegs")
+    spec.body("sacrum").add_joint(name="lumbar_flexion", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[1.0, 0.0, 0.0],
+                                  range=[-0.5, 1.0], limited=mujoco.mjtLimited.mjLIMITED_TRUE)
+    return Model(mjmodel=spec.compile())
+
+
+def test_models_load_by_name_with_their_coordinates_and_muscles(model, abdomen):
+    assert model.source == "myolegs" and model.n == 20 and len(model.muscle_names) == 80
+    assert abdomen.source == "myolegs_abdomen" and abdomen.n == 23 and len(abdomen.muscle_names) == 86
+    assert set(abdomen.coord_names) - set(model.coord_names) == {"flex_extension", "lat_bending", "axial_rotation"}
+    assert {n for n in abdomen.muscle_names if n not in model.muscle_names} == {
+        f"{b}_{s}" for b in ("ercspn", "intobl", "extobl") for s in "rl"}
+    # Same machinery: the knee and patella dependents, 6 contact points per foot, the same mass.
+    assert len(abdomen.dep) == len(model.dep) == 14
+    assert abdomen.contact_names == model.contact_names
+    assert abdomen.body_mass == pytest.approx(model.body_mass)
+    with pytest.raises(ModelError, match="unknown model 'myolegz'.*myolegs_abdomen"):
+        Model("myolegz")
+
+
+def test_abdomen_jacobians_and_moment_arms_match_finite_differences(abdomen):
+    rng = np.random.default_rng(7)
+    dq = rng.normal(0, 0.15, abdomen.n)
+    dq[:3] = 0
+    q = abdomen.integrate(abdomen.standing_posture(), dq)
+    st = abdomen.evaluate(q, bodies=("pelvis", "toes_r"))
+    np.testing.assert_allclose(st.J_com, _fd(abdomen, q, lambda s: s.com), atol=2e-7)
+    np.testing.assert_allclose(st.J_contact, _fd(abdomen, q, lambda s: s.contact_pos), atol=2e-7)
+    np.testing.assert_allclose(st.B, -_fd(abdomen, q, lambda s: s.length).T, atol=1e-7)
+    # The trunk muscles act on the lumbar joints (and only there): 6 muscles x 3 coordinates.
+    lumbar = [abdomen.index[c] for c in ("flex_extension", "lat_bending", "axial_rotation")]
+    trunk = [abdomen.muscle_names.index(f"{b}_{s}") for b in ("ercspn", "intobl", "extobl") for s in "rl"]
+    assert np.abs(st.B[np.ix_(lumbar, trunk)]).max(axis=0).min() > 0.01  # > 1 cm on some lumbar axis
+    legs = [c for c in range(abdomen.n_root, abdomen.n) if c not in lumbar]
+    assert np.abs(st.B[np.ix_(legs, trunk)]).max() == 0
+
+
+def _com_shift(m, q, coord, value, body):
+    """Whole-body COM and the COM of `body`'s subtree moved by setting `coord` to q[coord] + value,
+    from MuJoCo's own subtree COMs (an oracle independent of Model.evaluate)."""
+    d = mujoco.MjData(m.m)
+    out = []
+    for v in (0.0, value):
+        qq = q.copy()
+        qq[m.nq_root + m.index[coord] - m.n_root] += v
+        d.qpos[:] = m.full_qpos(qq)
+        mujoco.mj_kinematics(m.m, d)
+        mujoco.mj_comPos(m.m, d)
+        out.append((d.subtree_com[1].copy(), d.subtree_com[body].copy()))
+    return out[1][0] - out[0][0], out[1][1] - out[0][1]
+
+
+@pytest.mark.parametrize("name", ["myolegs", "myolegs_abdomen", "forward-axis hinge"])
+def test_trunk_joints_move_the_trunk_the_way_their_names_say(name):
+    """+0.3 rad of flexion moves the trunk forward (x), bending to the left (y), rotation the
+    COM by a few mm at most; on every model with trunk joints (MyoLeg's torso is rigid)."""
+    m = _trunk_variant_with_a_forward_axis() if name == "forward-axis hinge" else Model(name)
+    q = m.standing_posture()  # facing +x, y to the left
+    expected = {"myolegs": {}, "forward-axis hinge": {"bending": (("lumbar_flexion", -1.0),)},
+                "myolegs_abdomen": {"flexion": (("flex_extension", -1.0),), "bending": (("lat_bending", -1.0),),
+                                    "rotation": (("axial_rotation", 1.0),)}}[name]
+    assert m.trunk_joints == expected
+    for motion, joints in m.trunk_joints.items():
+        for coord, sign in joints:
+            body = int(m.m.jnt_bodyid[m.m.joint(coord).id])
+            com, trunk = _com_shift(m, q, coord, 0.3 * sign, body)
+            if motion == "flexion":
+                assert com[0] > 0.02 and trunk[0] > 0.05, (coord, com, trunk)
+                assert abs(com[1]) < 0.002 and abs(trunk[1]) < 0.005, (coord, com, trunk)
+            elif motion == "bending":
+                assert com[1] > 0.02 and trunk[1] > 0.05, (coord, com, trunk)
+                assert abs(com[0]) < 0.002 and abs(trunk[0]) < 0.005, (coord, com, trunk)
+            else:
+                assert np.linalg.norm(com) < 0.003 and np.linalg.norm(trunk) < 0.01, (coord, com, trunk)
+            qq = q.copy()
+            qq[m.nq_root + m.index[coord] - m.n_root] += 0.3 * sign
+            angles = m.trunk_angles(qq)
+            assert angles[motion] == pytest.approx(0.3, abs=0.01)
+            assert all(abs(angles[o]) < 0.05 for o in ("flexion", "bending", "rotation") if o != motion)
+    # A rigid torso never flexes, whatever the legs do; its lean follows the pelvis.
+    if not m.trunk_joints:
+        qq = q.copy()
+        qq[m.nq_root + m.index["hip_flexion_r"] - m.n_root] += 0.5
+        qq[3:7] = [np.cos(0.15), 0, np.sin(0.15), 0]  # pitch the root 0.3 rad about y: leans forward
+        a = m.trunk_angles(qq)
+        assert abs(a["flexion"]) < 1e-9 and a["lean"] > 0.2
+
+
+def test_chest_load_rides_on_the_moving_thorax(abdomen):
+    loaded = Model("myolegs_abdomen", loads=[Load("chest", 40.0)])
+    q = loaded.standing_posture()
+    k = loaded.nq_root + loaded.index["flex_extension"] - loaded.n_root
+    bid, local = loaded.resolve_segment("chest")
+    assert loaded.m.body(bid).name == "torso"
+    st0 = loaded.evaluate(q)
+    q1 = q.copy()
+    q1[k] -= 0.3  # flexion forward
+    st1 = loaded.evaluate(q1)
+    u0, u1 = abdomen.evaluate(q), abdomen.evaluate(q1)
+    # The 40 kg follow the thorax: the loaded COM moves forward more than the unloaded one.
+    assert st1.com[0] - st0.com[0] > (u1.com[0] - u0.com[0]) + 0.01
+    # And the lumbar extensors carry it: the generalised gravity force on flexion grows by ~m g r.
+    assert abs(st1.tau_gravity[loaded.index["flex_extension"]]) > abs(u1.tau_gravity[abdomen.index["flex_extension"]]) + 40 * 9.81 * 0.1
+
+
+def test_trunk_muscles_hold_a_forward_lean(abdomen):
     from muscleik.statics import Statics
 
-    m = Model(trunk=True)
-    assert TRUNK_JOINT in m.joint_names and m.n == 21
-    assert m.muscle_names[-2:] == ("trunk_extensor", "trunk_flexor")
-    q = m.standing_posture()
-    k = m.nq_root + m.index[TRUNK_JOINT] - m.n_root
-    q[k] = 0.3  # lean forward: the extensor must hold the trunk
-    st = m.evaluate(q)
-    np.testing.assert_allclose(st.B[m.index[TRUNK_JOINT], -2:], [-0.05, 0.08], atol=1e-12)
-    r = Statics(m).solve(st)
-    assert r.feasible
-    assert r.forces[-2] > 100.0 and r.forces[-1] < r.forces[-2]
+    q = abdomen.standing_posture()
+    up = Statics(abdomen).solve(abdomen.evaluate(q))
+    q1 = q.copy()
+    q1[abdomen.nq_root + abdomen.index["flex_extension"] - abdomen.n_root] -= 0.3
+    lean = Statics(abdomen).solve(abdomen.evaluate(q1))
+    assert up.feasible and lean.feasible
+    ercspn = [abdomen.muscle_names.index(f"ercspn_{s}") for s in "rl"]
+    assert lean.forces[ercspn].sum() > up.forces[ercspn].sum() + 200.0
 
 
 def test_strength_factor_scales_every_muscle_in_the_mujoco_model_too(stand):
@@ -156,3 +267,33 @@ def test_strength_factor_scales_every_muscle_in_the_mujoco_model_too(stand):
     np.testing.assert_allclose(-d.actuator_force[weak.muscle_ids], st.f_max, rtol=1e-10, atol=1e-9)
     with pytest.raises(ModelError, match="strength"):
         Model(strength=0.0)
+
+
+def test_abdomen_force_sensitivity_matches_central_differences(abdomen):
+    """∂f/∂θ through the same statics machinery, lumbar coordinates included."""
+    from muscleik.statics import Statics
+
+    q = abdomen.squat_posture(0.15)
+    # A forward lean, slightly bent and turned: off the symmetric posture, where the active set
+    # of the statics changes under any lateral bending.
+    for coord, v in (("flex_extension", -0.2), ("lat_bending", 0.05), ("axial_rotation", 0.05)):
+        q[abdomen.nq_root + abdomen.index[coord] - abdomen.n_root] = v
+    s = Statics(abdomen)
+    st = abdomen.evaluate(q)
+    r = s.solve(st)
+    assert r.feasible
+    dfd = s.sensitivity(q, r, st)
+    checked = []
+    for c in range(3, abdomen.n):
+        h = 1e-5
+        e = np.zeros(abdomen.n)
+        e[c] = h
+        rp = s.solve(abdomen.evaluate(abdomen.integrate(q, e)), r.contact_mask, warm=False)
+        rm = s.solve(abdomen.evaluate(abdomen.integrate(q, -e)), r.contact_mask, warm=False)
+        if not (np.array_equal(rp.sense, r.sense) and np.array_equal(rm.sense, r.sense)):
+            continue  # active set changed: the derivative is not defined there
+        fd = (rp.forces - rm.forces) / (2 * h)
+        assert np.abs(fd - dfd[:, c]).max() <= 1e-3 * max(1.0, np.abs(fd).max()), abdomen.coord_names[c]
+        checked.append(abdomen.coord_names[c])
+    assert {"flex_extension", "lat_bending", "axial_rotation"} <= set(checked)
+    assert len(checked) >= 18

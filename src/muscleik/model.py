@@ -9,6 +9,11 @@ constraints), and every Jacobian, moment arm and generalised force is carried th
 rule G = ∂q_full/∂θ.
 
 World frame of the default posture: x forward, y left, z up, floor at z = 0.
+
+Built-in models (by name, from the `myo-sim` package): `myolegs` (MyoLeg, 80 muscles, rigid
+torso, 20 independent coordinates) and `myolegs_abdomen` (MyoLeg with the lumbar spine: a 3-DOF
+lumbar joint on `lumbar5` and six trunk muscles, 23 coordinates, 86 muscles). Any other MuJoCo XML
+with muscle actuators loads by path through the same machinery.
 """
 
 from __future__ import annotations
@@ -28,6 +33,15 @@ from muscleik.muscles import MuscleParams, force_bounds
 
 GRAVITY = 9.81
 DEFAULT_MODEL = "myolegs"
+# Built-in models by name: what each is (myo-sim's `build_spec` composes them).
+BUILTIN_MODELS = {
+    "myolegs": "MyoLeg: 80 muscles, rigid torso (20 independent coordinates)",
+    "myolegs_abdomen": "MyoLeg with the lumbar spine: 3-DOF lumbar joint and 6 trunk muscles "
+                       "(23 independent coordinates, 86 muscles)",
+}
+# Trunk degrees of freedom, in the order they are reported; each positive direction is anatomical:
+# flexion = leaning forward, bending = toward the body's left, rotation = turning the chest left.
+TRUNK_MOTIONS = ("flexion", "bending", "rotation")
 SIDES = ("r", "l")
 SIDE_NAMES = {"r": "right", "l": "left"}
 
@@ -140,23 +154,27 @@ def _rotz(angle: float) -> np.ndarray:
 class Model:
     """A MuJoCo muscle model with independent coordinates, loads and foot contact points.
 
-    `path=None` loads the embedded default (`myolegs` from myo-sim); otherwise any MuJoCo XML
-    with muscle actuators. `joint_limits=False` switches the hard joint ranges off (the muscles'
+    `path` is a built-in model's name (`BUILTIN_MODELS`; None = `DEFAULT_MODEL`) or the path of
+    any MuJoCo XML with muscle actuators. `joint_limits=False` switches the hard joint ranges off (the muscles'
     own bounds then decide the range of motion).
     """
 
     def __init__(self, path: str | Path | None = None, *, joint_limits: bool = True,
-                 loads: Sequence[Load] = (), mjmodel: mujoco.MjModel | None = None, trunk: bool = False,
+                 loads: Sequence[Load] = (), mjmodel: mujoco.MjModel | None = None,
                  strength: float = 1.0):
         if mjmodel is not None:
             self.m = mjmodel
             self.source = "custom"
-        elif path is None or str(path) == DEFAULT_MODEL:
-            self.m = _load_default(trunk)
-            self.source = DEFAULT_MODEL + ("+trunk" if trunk else "")
+        elif path is None or str(path) in BUILTIN_MODELS:
+            name = DEFAULT_MODEL if path is None else str(path)
+            self.m = _load_builtin(name)
+            self.source = name
         else:
             p = Path(path)
             if not p.exists():
+                if p.suffix.lower() != ".xml" and len(p.parts) == 1:
+                    raise ModelError(f"unknown model {str(path)!r}: built-in models are "
+                                     f"{', '.join(BUILTIN_MODELS)}, or give the path of a MuJoCo XML file")
                 raise ModelError(f"model file {p} does not exist")
             try:
                 self.m = mujoco.MjModel.from_xml_path(str(p))
@@ -173,6 +191,7 @@ class Model:
         self._setup_coordinates()
         self._setup_muscles()
         self._setup_contacts()
+        self._setup_trunk()
         self.loads: tuple[Load, ...] = ()
         self._load_terms: list[tuple[int, np.ndarray, float, np.ndarray]] = []
         self.set_loads(loads)
@@ -335,6 +354,84 @@ class Model:
         self._contact_local = np.array([c.local for c in self.contacts])
         self._contact_bodies = np.unique(self._contact_body)
         self._contact_slot = np.searchsorted(self._contact_bodies, self._contact_body)
+
+    def _setup_trunk(self) -> None:
+        """Find the trunk's own joints and what each does, from the geometry alone.
+
+        The trunk is the body the `torso` alias names; its joints are the independent hinges on
+        the chain from it down to the first body it shares with the pelvis. Each is classified
+        by its axis at the reference posture against anatomical directions measured on the
+        model, not read from joint names or frame conventions: up = from the heels to the
+        pelvis, right = from the left hip to the right, forward = up × right. A hinge about the
+        right axis is flexion (its sign chosen so + leans forward), about the forward axis
+        bending (+ toward the left), about the up axis rotation (+ turns the chest left).
+        `trunk_joints` maps each motion to ((coordinate, sign), ...); empty for a rigid torso.
+        """
+        m, d = self.m, self.d
+        self.trunk_joints: dict[str, tuple[tuple[str, float], ...]] = {}
+        self._trunk_frames = None
+        names = [SEGMENT_ALIASES["torso"][0], "pelvis", "femur_r", "femur_l", "calcn_r", "calcn_l"]
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in names]
+        if min(ids) < 0:
+            return
+        torso, pelvis, fr, fl, cr, cl = ids
+        d.qpos[:] = m.qpos0
+        mujoco.mj_kinematics(m, d)
+        up = d.xpos[pelvis] - 0.5 * (d.xpos[cr] + d.xpos[cl])
+        up /= np.linalg.norm(up)
+        right = d.xpos[fr] - d.xpos[fl]
+        right -= (right @ up) * up
+        right /= np.linalg.norm(right)
+        fwd = np.cross(up, right)
+
+        def chain(b):
+            out = []
+            while b > 0:
+                out.append(b)
+                b = int(m.body_parentid[b])
+            return out
+
+        below_pelvis = set(chain(pelvis))
+        bodies = [b for b in chain(torso) if b not in below_pelvis]
+        found: dict[str, list[tuple[str, float]]] = {k: [] for k in TRUNK_MOTIONS}
+        independent = {int(j) for j in self.joint_ids}
+        for j in range(m.njnt):
+            if int(m.jnt_bodyid[j]) not in bodies or j not in independent:
+                continue
+            if int(m.jnt_type[j]) != int(mujoco.mjtJoint.mjJNT_HINGE):
+                continue
+            a = d.xaxis[j]
+            comp = {"flexion": a @ right, "bending": a @ fwd, "rotation": a @ up}
+            motion = max(comp, key=lambda k: abs(comp[k]))
+            if abs(comp[motion]) < 0.9:  # an oblique axis: no single anatomical meaning
+                continue
+            sign = {"flexion": -1.0, "bending": -1.0, "rotation": 1.0}[motion] * math.copysign(1.0, comp[motion])
+            found[motion].append((m.joint(j).name, sign))
+        self.trunk_joints = {k: tuple(v) for k, v in found.items() if v}
+        # Reference frames for `trunk_angles`: the anatomical directions in the pelvis frame, the
+        # trunk's orientation relative to the pelvis, and the trunk's up direction in its frame.
+        Rp, Rt = d.xmat[pelvis].reshape(3, 3), d.xmat[torso].reshape(3, 3)
+        self._trunk_frames = (torso, pelvis, Rp.T @ fwd, Rp.T @ up, Rp.T @ (-right), Rp.T @ Rt, Rt.T @ up)
+
+    def trunk_angles(self, q: np.ndarray) -> dict[str, float]:
+        """The trunk's posture at q (rad), measured on the bodies' orientations, not on joints.
+
+        flexion / bending / rotation: the trunk relative to the pelvis (+ forward, toward the
+        left, chest turned left); lean: the trunk's forward tilt from the vertical in the world
+        (x forward, z up), which includes the pelvis tilt. A rigid torso has flexion 0.
+        """
+        if self._trunk_frames is None:
+            raise ModelError(f"model {self.source} has no torso/pelvis bodies to measure the trunk on")
+        torso, pelvis, fwd, up, left, rel0, up_t = self._trunk_frames
+        m, d = self.m, self.d
+        d.qpos[:] = self.full_qpos(self.check_posture(q))
+        mujoco.mj_kinematics(m, d)
+        Rp, Rt = d.xmat[pelvis].reshape(3, 3), d.xmat[torso].reshape(3, 3)
+        Q = (Rp.T @ Rt) @ rel0.T  # the trunk's rotation away from its reference, pelvis frame
+        u, f = Q @ up, Q @ fwd
+        uw = Rt @ up_t
+        return {"flexion": math.atan2(u @ fwd, u @ up), "bending": math.atan2(u @ left, u @ up),
+                "rotation": math.atan2(f @ left, f @ fwd), "lean": math.atan2(uw[0], uw[2])}
 
     # ------------------------------------------------------------------ loads
     def resolve_segment(self, segment: str) -> tuple[int, np.ndarray | None]:
@@ -649,45 +746,17 @@ class Model:
         return build(sol.x)
 
 
-_DEFAULT_CACHE: dict[str, mujoco.MjModel] = {}
+_BUILTIN_CACHE: dict[str, mujoco.MjModel] = {}
 
 
-# A lumbar joint for the default model (`Model(trunk=True)`): MyoLeg's torso is rigid with the
-# pelvis, so a chest load cannot lean back on its own. The hinge sits at the sacrum origin (the
-# pelvis origin), flexion forward positive; two lumped trunk muscles on fixed tendons drive it:
-# an extensor (erector spinae, 5 cm moment arm) and a flexor (rectus abdominis and obliques, 8 cm).
-# Peak forces give ≈ 150 N·m extension and ≈ 120 N·m flexion, in the range reported for adults.
-TRUNK_JOINT = "lumbar_flexion"
-TRUNK_RANGE = (-0.5, 1.0)  # rad
-TRUNK_MUSCLES = (("trunk_extensor", 0.05, 3000.0), ("trunk_flexor", -0.08, 1500.0))  # name, m/rad, N
-
-
-def _add_trunk(spec) -> None:
-    body = spec.body("sacrum")
-    body.add_joint(name=TRUNK_JOINT, type=mujoco.mjtJoint.mjJNT_HINGE, axis=[1.0, 0.0, 0.0],
-                   range=list(TRUNK_RANGE), limited=mujoco.mjtLimited.mjLIMITED_TRUE)
-    for name, coef, force in TRUNK_MUSCLES:
-        t = spec.add_tendon(name=f"{name}_path")
-        t.wrap_joint(TRUNK_JOINT, coef)
-        a = spec.add_actuator(name=name, trntype=mujoco.mjtTrn.mjTRN_TENDON, target=f"{name}_path")
-        a.set_to_muscle(timeconst=[0.01, 0.04], tausmooth=0.0, range=[0.75, 1.05], force=force, scale=200.0,
-                        lmin=0.5, lmax=1.6, vmax=1.5, fpmax=1.3, fvmax=1.2)
-        lo, hi = sorted((coef * TRUNK_RANGE[0], coef * TRUNK_RANGE[1]))
-        a.lengthrange = [lo, hi]
-
-
-def _load_default(trunk: bool = False) -> mujoco.MjModel:
-    """Compile myo-sim's `myolegs` once per process; later loads get an independent copy."""
-    key = "trunk" if trunk else "model"
-    if key not in _DEFAULT_CACHE:
+def _load_builtin(name: str) -> mujoco.MjModel:
+    """Compile a myo-sim model by name once per process; later loads get an independent copy."""
+    if name not in _BUILTIN_CACHE:
         try:
             from myo_sim.build.compose import build_spec
         except ImportError as e:  # pragma: no cover - dependency of the package
-            raise ModelError("the embedded model needs the `myo-sim` package (pip install myo-sim)") from e
+            raise ModelError("the built-in models need the `myo-sim` package (pip install myo-sim)") from e
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            spec = build_spec(DEFAULT_MODEL)
-            if trunk:
-                _add_trunk(spec)
-            _DEFAULT_CACHE[key] = spec.compile()
-    return copy.deepcopy(_DEFAULT_CACHE[key])
+            _BUILTIN_CACHE[name] = build_spec(name).compile()
+    return copy.deepcopy(_BUILTIN_CACHE[name])
