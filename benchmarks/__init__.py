@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, str] = {
     "loop_200hz_tick_ms": "muscleik.benchmarks.bench_loop:loop_200hz_tick_ms",
     "loop_500hz_tick_ms": "muscleik.benchmarks.bench_loop:loop_500hz_tick_ms",
     "retarget_fps": "muscleik.benchmarks.bench_retarget:retarget_fps",
+    "ik_step_abdomen_ms": "muscleik.benchmarks.bench_abdomen:ik_step_abdomen_ms",
 }
 
 

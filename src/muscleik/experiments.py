@@ -63,15 +63,17 @@ def _polygon_contains(points_xy: np.ndarray, p: np.ndarray, tol: float = 1e-6) -
 
 def run_experiment(name: str = "squat", *, depth: float = 0.28, step: float = 0.01, load_kg: float = 0.0,
                    load_segment: str = "chest", config: IKConfig = IKConfig(), progress=None,
-                   model: Model | None = None, trunk: bool = False) -> Run:
-    """Run `squat` (pelvis down by `depth`) or `pelvis-forward` (pelvis forward by `depth`)."""
+                   model: Model | str | None = None) -> Run:
+    """Run `squat` (pelvis down by `depth`) or `pelvis-forward` (pelvis forward by `depth`).
+
+    `model`: a loaded Model (its loads are replaced) or a built-in model's name / XML path."""
     if name not in ("squat", "pelvis-forward"):
         raise ValueError(f"unknown experiment {name!r}; known: squat, pelvis-forward, squat-matrix")
     if not (0 < depth <= 0.6) or not (0 < step <= depth):
         raise ValueError(f"depth must be in (0, 0.6] m and step in (0, depth]; got depth={depth}, step={step}")
     loads = [Load(load_segment, load_kg)] if load_kg else []
-    if model is None:
-        model = Model(loads=loads, joint_limits=config.joint_limits, trunk=trunk)
+    if model is None or isinstance(model, (str, Path)):
+        model = Model(model, loads=loads, joint_limits=config.joint_limits)
     else:
         model.set_loads(loads)
     ik = IK(model, config)
@@ -112,8 +114,11 @@ def summary(run: Run) -> dict:
     lift = next((f for f in run.frames if max(f.heel.values()) > HEEL_OFF_M), None)
     steps = [t for f in run.frames for t in f.step_ms]
     cfg = run.config
+    deepest = max(run.frames, key=lambda f: f.pelvis_drop + f.pelvis_fwd)
+    trunk = m.trunk_angles(deepest.q)
     out = {
         "experiment": run.name,
+        "model": m.source,
         "criterion": cfg.criterion,
         "load_kg": run.load_kg,
         "load_segment": run.load_segment if run.load_kg else None,
@@ -124,6 +129,10 @@ def summary(run: Run) -> dict:
         "ankle_limit_deg": math.degrees(m.upper[m.index["ankle_angle_r"]]) if np.isfinite(m.upper[m.index["ankle_angle_r"]]) else None,
         "ankle_end_deg": math.degrees(last.q[ia]),
         "com_ap_m": float(last.com[0] - last.heel_line_x),
+        # The trunk at the deepest frame: flexion relative to the pelvis (+ forward; 0 for a rigid
+        # torso) and its forward lean from the vertical in the world (includes the pelvis tilt).
+        "trunk_flexion_deg": math.degrees(trunk["flexion"]),
+        "trunk_lean_deg": math.degrees(trunk["lean"]),
         "toe_drift_m": max(f.toe_drift for f in run.frames),
         "pelvis_error_m": max(f.pelvis_error for f in run.frames),
         "max_bound_violation": max(f.bound_violation for f in run.frames),
@@ -137,7 +146,7 @@ def summary(run: Run) -> dict:
                         "lower_rows": cfg.lower_rows, "heel_pad": cfg.heel_pad,
                         "heel_spring": cfg.heel_spring,
                         "complementarity": "on" if cfg.contact_complementarity else "off",
-                        "trunk_joint": m.source.endswith("+trunk")},
+                        "trunk_joints": sorted(m.trunk_joints)},
         "depth_m": run.frames[-1].pelvis_drop if run.name == "squat" else run.frames[-1].pelvis_fwd,
     }
     if run.name == "pelvis-forward":
@@ -280,11 +289,12 @@ def matrix_variants(axes: dict = MATRIX_AXES) -> list[IKConfig]:
     return out
 
 
-def run_matrix(depth: float = 0.28, step: float = 0.01, variants=None, progress=None) -> list[dict]:
-    """Every variant × loads 0/20/40 kg; one row per variant."""
+def run_matrix(depth: float = 0.28, step: float = 0.01, variants=None, progress=None,
+               model: str | None = None) -> list[dict]:
+    """Every variant × loads 0/20/40 kg on `model` (a built-in name or XML path); one row per variant."""
     rows = []
     variants = variants or matrix_variants()
-    model = Model()
+    model = Model(model)
     for v_i, cfg in enumerate(variants):
         row = {"variant": _variant_name(cfg),
                "config": {k: getattr(cfg, k) for k in (*MATRIX_AXES, "heel_pad", "heel_spring")}}
@@ -292,7 +302,7 @@ def run_matrix(depth: float = 0.28, step: float = 0.01, variants=None, progress=
             run = run_experiment("squat", depth=depth, step=step, load_kg=load, config=cfg, model=model)
             s = summary(run)
             row[f"{int(load)}kg"] = {k: s[k] for k in ("heel_rise_m", "heel_lift_pelvis_drop_m", "heel_lift_ankle_deg",
-                                                      "com_ap_m", "statics_infeasible_frames", "toe_drift_m",
+                                                      "com_ap_m", "trunk_flexion_deg", "statics_infeasible_frames", "toe_drift_m",
                                                       "pelvis_error_m", "com_in_polygon_all_frames", "max_bound_violation")}
             if progress:
                 progress(v_i, len(variants), load)
@@ -343,14 +353,21 @@ MATRIX_BEGIN = "<!-- squat-matrix:begin -->"
 MATRIX_END = "<!-- squat-matrix:end -->"
 
 
-def update_experiments_doc(doc: Path, table: str, note: str = "") -> None:
-    """Replace the generated table between the markers of docs/experiments.md (append if absent)."""
+def update_experiments_doc(doc: Path, table: str, note: str = "", model: str | None = None) -> None:
+    """Replace the generated table between the markers of docs/experiments.md (append if absent).
+    A model other than the default has its own markers (`squat-matrix:NAME:begin`)."""
+    from muscleik.model import DEFAULT_MODEL
+
     text = doc.read_text() if doc.exists() else "# Experiments\n"
-    block = f"{MATRIX_BEGIN}\n{note}\n\n{table}\n{MATRIX_END}"
-    if MATRIX_BEGIN in text and MATRIX_END in text:
-        a = text.index(MATRIX_BEGIN)
-        b = text.index(MATRIX_END) + len(MATRIX_END)
+    begin, end = MATRIX_BEGIN, MATRIX_END
+    if model not in (None, DEFAULT_MODEL):
+        begin, end = (f"<!-- squat-matrix:{model}:{w} -->" for w in ("begin", "end"))
+    block = f"{begin}\n{note}\n\n{table}\n{end}"
+    if begin in text and end in text:
+        a = text.index(begin)
+        b = text.index(end) + len(end)
         text = text[:a] + block + text[b:]
     else:
-        text = text.rstrip() + "\n\n## The squat matrix (generated by `muscleik experiment squat-matrix`)\n\n" + block + "\n"
+        flag = "" if begin == MATRIX_BEGIN else f" --model {model}"
+        text = text.rstrip() + f"\n\n## The squat matrix (generated by `muscleik experiment squat-matrix{flag}`)\n\n" + block + "\n"
     doc.write_text(text)

@@ -15,7 +15,8 @@ def register(sub) -> None:
     p.add_argument("--force", action="append", default=[], metavar="SEGMENT=FX,FY,FZ",
                    help="external force on a segment, N in the world frame (x forward, z up)")
     p.add_argument("--ground", choices=("contact", "prescribed"), default="contact")
-    p.add_argument("--model", default=None, help="MuJoCo XML with muscle actuators (default: embedded myolegs)")
+    p.add_argument("--model", default=None, metavar="NAME|PATH",
+                   help="musculoskeletal model: myolegs (default), myolegs_abdomen, or a MuJoCo XML with muscle actuators")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_statics)
 

@@ -22,6 +22,8 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="squat on the simulated Dynamixel leg rig through the muscle IK (~10 s)")
     p.add_argument("--config", default="dynamixel_leg", help="rig config (name or path)")
     p.add_argument("--criterion", choices=("muscle", "min_norm", "weighted"), default="muscle")
+    p.add_argument("--model", default=None, metavar="NAME|PATH",
+                   help="musculoskeletal model: myolegs (default), myolegs_abdomen, or a MuJoCo XML path")
     p.add_argument("--rate", type=float, default=100.0, help="loop rate, Hz")
     p.add_argument("--duration", type=float, default=10.0, help="seconds")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
@@ -118,9 +120,13 @@ def cmd_demo(args) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     record = args.out / "demo_record.csv"
-    print(f"demo: loading the musculoskeletal model (MyoLeg, 80 muscles) and the {args.criterion} IK ...",
+    print(f"demo: loading the musculoskeletal model ({args.model or 'myolegs'}) and the {args.criterion} IK ...",
           file=sys.stderr, flush=True)
-    solver = _HeelWatch(make_solver(args.criterion, args.rate))
+    try:
+        solver = _HeelWatch(make_solver(args.criterion, args.rate, args.model))
+    except RuntimeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     source = open_input("trajectory:squat")
     options = LoopOptions(rate_hz=args.rate, duration_s=args.duration, record=record)
     print(f"demo: squat trajectory on {len(rig.joints)} emulated Dynamixel servos ({rig.name}), "
@@ -138,6 +144,7 @@ def cmd_demo(args) -> int:
     stats["heel_rise_max_m"] = {"left": max((h[1] for h in heel), default=0.0),
                                 "right": max((h[2] for h in heel), default=0.0)}
     stats["criterion"] = args.criterion
+    stats["model"] = solver.solver.model.source
     stats["plots"] = str(_plots(record, heel, args.out))
     (args.out / "demo_summary.json").write_text(json.dumps(stats, indent=2, default=float))
     if args.json:

@@ -25,8 +25,8 @@ def register(sub) -> None:
                    help="with --heel-pad: the pad is a preloaded spring of this stiffness (0 = force-capacity pad)")
     p.add_argument("--complementarity", choices=("on", "off"), default="on",
                    help="a foot point carrying force cannot leave the floor within one IK step")
-    p.add_argument("--trunk", action="store_true",
-                   help="add a lumbar joint with two lumped trunk muscles (the torso can lean on its own)")
+    p.add_argument("--model", default=None, metavar="NAME|PATH",
+                   help="built-in model (myolegs, myolegs_abdomen: with the lumbar spine) or MuJoCo XML; default myolegs")
     p.add_argument("--out", type=Path, default=Path("out/experiments"), help="output directory")
     p.add_argument("--no-compare", action="store_true", help="skip the min_norm run beside it")
     p.add_argument("--json", action="store_true", help="print the JSON summary to stdout")
@@ -55,7 +55,7 @@ def cmd_experiment(args) -> int:
                        contact_complementarity=args.complementarity == "on")
         depth = args.depth if args.depth is not None else (0.28 if args.name == "squat" else 0.10)
         kw = dict(depth=depth, step=args.step, load_kg=load.mass if load else 0.0,
-                  load_segment=load.segment if load else "chest", trunk=args.trunk)
+                  load_segment=load.segment if load else "chest", model=args.model)
         runs = {args.criterion: ex.run_experiment(args.name, config=cfg, progress=_progress(args.criterion), **kw)}
         if not args.no_compare and args.criterion != "min_norm":
             base = IKConfig(criterion="min_norm", pelvis=args.pelvis, pelvis_orientation=args.pelvis_orientation,
@@ -67,7 +67,8 @@ def cmd_experiment(args) -> int:
     out = ex.summary(runs[args.criterion])
     if "min_norm" in runs and args.criterion != "min_norm":
         out["min_norm"] = ex.summary(runs["min_norm"])
-    tag = f"{args.name}_{args.criterion}" + (f"_{load.segment}{load.mass:g}kg" if load else "")
+    tag = (f"{args.name}_{args.criterion}" + (f"_{load.segment}{load.mass:g}kg" if load else "")
+           + (f"_{Path(args.model).stem}" if args.model else ""))
     out_dir = args.out / tag
     out["outputs"] = ex.write_outputs(runs, out_dir)
     (out_dir / "summary.json").write_text(json.dumps(out, indent=2))
@@ -104,14 +105,22 @@ def _matrix(args) -> int:
     def prog(i, n, load):
         print(f"\rsquat-matrix: variant {i + 1}/{n}, load {load:g} kg", end="", file=sys.stderr, flush=True)
 
-    rows = ex.run_matrix(depth=depth, step=args.step, progress=prog)
+    from muscleik.model import ModelError
+
+    try:
+        rows = ex.run_matrix(depth=depth, step=args.step, progress=prog, model=args.model)
+    except ModelError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(file=sys.stderr)
     table = ex.matrix_markdown(rows)
     doc = Path("docs/experiments.md")
     if doc.parent.exists():
         ex.update_experiments_doc(doc, table, f"Depth {depth:.2f} m in {args.step * 100:.0f} cm frames; criterion muscle; "
-                                  "(1) = unloaded heel rise ≥ 20 mm; (2) = 40 kg heel rise ≤ 5 mm and COM ≥ 1 cm nearer the heels.")
+                                  "(1) = unloaded heel rise ≥ 20 mm; (2) = 40 kg heel rise ≤ 5 mm and COM ≥ 1 cm nearer the heels.",
+                                  model=args.model)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "squat_matrix.json").write_text(json.dumps(rows, indent=2))
+    name = "squat_matrix" + (f"_{Path(args.model).stem}" if args.model else "")
+    (args.out / f"{name}.json").write_text(json.dumps(rows, indent=2))
     print(json.dumps(rows, indent=2) if args.json else table)
     return 0

@@ -17,6 +17,8 @@ def register(sub) -> None:
     p.add_argument("-o", "--out", required=True, metavar="OUTDIR", help="output folder (one sub-folder per clip)")
     p.add_argument("--map", default=None, help="map name (plug_in_gait, bvh_common) or YAML path; default by clip kind")
     p.add_argument("--criterion", choices=("muscle", "min_norm"), default="muscle")
+    p.add_argument("--model", default=None, metavar="NAME|PATH",
+                   help="musculoskeletal model: myolegs (default), myolegs_abdomen, or a MuJoCo XML path")
     p.add_argument("--scale", type=float, default=None, help="clip length unit in metres (BVH default 0.01)")
     p.add_argument("--no-fit", action="store_true", help="do not scale the clip to the model's segment lengths")
     p.add_argument("--no-plot", action="store_true")
@@ -30,7 +32,7 @@ def _options(args):
     from muscleik.retarget.core import RetargetOptions
 
     return RetargetOptions(map=args.map, criterion=args.criterion, scale=args.scale, fit=not args.no_fit,
-                           plot=not args.no_plot)
+                           plot=not args.no_plot, model=args.model)
 
 
 def cmd_retarget(args) -> int:

@@ -20,14 +20,20 @@ from muscleik.rig import ConfigError, RigConfig, calibration_document, calibrati
 EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
 
 
-def make_solver(criterion: str, rate_hz: float):
-    """The IK's loop solver (`muscleik.ik.make_loop_solver`); imported lazily because it loads
-    the musculoskeletal model. Raises RuntimeError with a clear message when unavailable."""
+def make_solver(criterion: str, rate_hz: float, model: str | None = None):
+    """The IK's loop solver (`muscleik.ik.make_loop_solver`) on `model` (a built-in name or XML
+    path; None = the default); imported lazily because it loads the musculoskeletal model.
+    Raises RuntimeError with a clear message when unavailable or the model cannot be loaded."""
     try:
         from muscleik.ik import make_loop_solver
+        from muscleik.model import Model, ModelError
     except ImportError as e:
         raise RuntimeError(f"the IK solver is not available (muscleik.ik.make_loop_solver: {e})") from None
-    return make_loop_solver(criterion=criterion, rate_hz=rate_hz)
+    try:
+        mdl = Model(model)
+    except ModelError as e:
+        raise RuntimeError(str(e)) from None
+    return make_loop_solver(criterion=criterion, rate_hz=rate_hz, model=mdl)
 
 
 @contextlib.contextmanager
@@ -92,7 +98,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     rate = args.rate or rig.rate_hz
     try:
-        solver = make_solver(args.criterion, rate)
+        solver = make_solver(args.criterion, rate, args.model)
     except RuntimeError as e:
         print(f"error: muscleik run: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -226,6 +232,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sim-fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault into the twin, e.g. no-reply:id=3:at=2.0 (repeatable)")
     p.add_argument("--criterion", default="muscle", help="IK criterion: muscle, min_norm, weighted")
+    p.add_argument("--model", default=None, metavar="NAME|PATH",
+                   help="musculoskeletal model: myolegs (default), myolegs_abdomen, or a MuJoCo XML path")
     p.add_argument("--allow-torque-on", action="store_true", help="take over a rig whose torque is already on")
     p.add_argument("--hold-after", type=float, default=0.1, help="stale input: hold after this many s")
     p.add_argument("--park-after", type=float, default=1.0, help="stale input: ramp to parking after this many s")

@@ -47,9 +47,9 @@ def retarget_job(clip: str, outdir: str, options: dict) -> dict:
     tmp = final.parent / f".{final.name}.partial-{os.getpid()}"
     try:
         opts = RetargetOptions(**options)
-        model = _MODEL.get("m")
+        model = _MODEL.get(opts.model)
         if model is None:  # one model per worker process: loading it costs about a second
-            model = _MODEL["m"] = Model()
+            model = _MODEL[opts.model] = Model(opts.model)
         if tmp.exists():
             shutil.rmtree(tmp)
         result = retarget(clip, model, opts)

@@ -47,6 +47,7 @@ class RetargetOptions:
     contact_speed: float = 0.35
     max_iter_first: int = 200
     plot: bool = True
+    model: str | None = None  # built-in model name or XML path (None: the default); see `retarget`
 
 
 @dataclass
@@ -285,7 +286,7 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
     if not isinstance(clip, Clip):
         clip = read_clip(clip, scale=opts.scale)
     mapping = load_mapping(opts.map or default_mapping_for(clip))
-    model = model or Model()
+    model = model or Model(opts.model)
     q_ref = model.standing_posture()
     prep = prepare(clip, mapping, model, q_ref, opts)
     goals = prep.goals(opts.soft)
