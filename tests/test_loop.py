@@ -401,7 +401,7 @@ def _squat_file(tmp_path) -> Path:
 def fake_ik(monkeypatch):
     import muscleik.commands.rig as cmd
 
-    monkeypatch.setattr(cmd, "make_solver", lambda criterion, rate: FakeSolver(DXL.human_joints))
+    monkeypatch.setattr(cmd, "make_solver", lambda criterion, rate, model=None: FakeSolver(DXL.human_joints))
 
 
 def test_cli_run_clean_and_fault(tmp_path, fake_ik, capsys):

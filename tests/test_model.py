@@ -1,5 +1,7 @@
 """Model quantities against independent oracles: finite differences and MuJoCo's own functions."""
 
+import warnings
+
 import mujoco
 import numpy as np
 import pytest
@@ -137,10 +139,14 @@ def _trunk_variant_with_a_forward_axis():
     mistake of an earlier hand-made variant): the geometry must classify it as bending."""
     from myo_sim.build.compose import build_spec
 
-    spec = build_spec("myolegs")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        spec = build_spec("myolegs")
     spec.body("sacrum").add_joint(name="lumbar_flexion", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[1.0, 0.0, 0.0],
                                   range=[-0.5, 1.0], limited=mujoco.mjtLimited.mjLIMITED_TRUE)
-    return Model(mjmodel=spec.compile())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return Model(mjmodel=spec.compile())
 
 
 def test_models_load_by_name_with_their_coordinates_and_muscles(model, abdomen):
