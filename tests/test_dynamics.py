@@ -112,3 +112,96 @@ def test_bad_motion_input(model):
         dyn.motion(model, np.array([q] * 5), 0.0)
     with pytest.raises(dyn.DynamicsError, match="cut-off"):
         dyn.lowpass(np.zeros((10, 2)), 100.0, -1.0)
+
+
+# ============================================================================ statics with demand
+from muscleik.statics import Statics  # noqa: E402
+
+
+def _generalised(model, st, res) -> np.ndarray:
+    """B f + Σ J_iᵀ F_i + residual, recomputed from the reported forces (not the QP's own rows)."""
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, st.qpos[3:7])
+    r = np.concatenate([res.residual_force, R.reshape(3, 3).T @ res.residual_moment])
+    tau = st.B @ res.forces + np.einsum("kin,ki->n", st.J_contact, res.contact_forces)
+    tau[: model.n_root] += r
+    return tau
+
+
+def test_default_demand_keeps_the_static_problem(model):
+    st = model.evaluate(model.standing_posture())
+    a = Statics(model).solve(st)
+    b = Statics(model).solve(st, demand=np.zeros(model.n))
+    assert a.feasible and b.feasible
+    np.testing.assert_allclose(a.x, b.x, atol=1e-9)
+    assert np.all(a.residual_force == 0) and np.all(a.residual_moment == 0)
+
+
+def test_demand_enters_the_equilibrium(model, flight):
+    """Standing posture, feet on the floor, a demand as a real motion has (here: the free-flight
+    clip's own demand at one frame): the reported forces satisfy B f + J_cᵀλ + r = demand − τ_g."""
+    qs, _ = flight
+    mo, D = dyn.demand(model, qs, RATE, cutoff_hz=None)
+    st = model.evaluate(model.standing_posture())
+    d = 0.2 * D[50]  # a fraction: the feet must be able to push it
+    d[: model.n_root] = 0.0
+    d[2] = 150.0  # and the body accelerating upward: the ground pushes 150 N more
+    # residuals priced like OpenSim's 1 N actuators against muscle activations (cost (f/A)², A ≤ 1)
+    w = 1.0 / model.muscle.f0.max()
+    res = Statics(model).solve(st, demand=d, residual_weight=(w, w))
+    assert res.feasible
+    np.testing.assert_allclose(_generalised(model, st, res), d - st.tau_gravity, atol=1e-5 * 735)
+    assert sum(res.grf_vertical(model).values()) > model.body_mass * 9.81 + 100.0
+
+
+def test_flight_needs_no_residual_with_its_demand(model, flight):
+    """In flight (no contact) the static rule has no solution; with the demand of the motion
+    the root needs nothing, and without it the residual takes the whole weight."""
+    qs, _ = flight
+    mo, D = dyn.demand(model, qs, RATE, cutoff_hz=None)
+    s = Statics(model)
+    k = 100
+    st = model.evaluate(mo.q[k])
+    none = np.zeros(len(model.contacts), bool)
+    assert not s.solve(st, none).feasible  # static rule: nothing holds the body up
+    res = s.solve(st, none, demand=D[k], residual_weight=(1.0, 1.0))
+    assert res.feasible
+    assert np.abs(res.residual_force).max() < 0.05 and np.abs(res.residual_moment).max() < 0.05
+    res0 = s.solve(st, none, residual_weight=(1.0, 1.0))
+    assert res0.residual_force[2] == pytest.approx(model.body_mass * 9.81, rel=1e-4)
+
+
+def test_residual_qp_agrees_with_a_second_solver(model, flight):
+    import quadprog
+
+    qs, _ = flight
+    _, D = dyn.demand(model, qs, RATE, cutoff_hz=None)
+    s = Statics(model)
+    st = model.evaluate(model.standing_posture())
+    mask = s.contact_mask(st)
+    d = 0.1 * D[60]
+    res = s.solve(st, mask, demand=d, residual_weight=(5.0, 2.0))
+    rw = (5.0, 2.0)
+    A, b, lo, up, _, nm = s.problem(st, mask, d, rw)
+    h = s._hessian(A.shape[1], nm, rw)
+    n = A.shape[1]
+    flo, fup = np.isfinite(lo), np.isfinite(up)
+    C = np.hstack([A.T, np.eye(n)[:, flo], -np.eye(n)[:, fup]])
+    bb = np.concatenate([b, lo[flo], -up[fup]])
+    x = quadprog.solve_qp(np.diag(h), np.zeros(n), C, bb, meq=A.shape[0])[0]
+    np.testing.assert_allclose(res.x, x, atol=1e-5 * max(1, np.abs(x).max()))
+    np.testing.assert_allclose(res.residual_force, x[n - 6: n - 3], atol=1e-5 * max(1, np.abs(x).max()))
+    # a tighter residual weight moves load from the residual to muscles and ground
+    tight = s.solve(st, mask, demand=d, residual_weight=(0.05, 0.02))
+    assert np.linalg.norm(tight.residual_force) < np.linalg.norm(res.residual_force) or np.linalg.norm(res.residual_force) < 1e-6
+
+
+def test_bad_demand_and_weight(model):
+    st = model.evaluate(model.standing_posture())
+    s = Statics(model)
+    with pytest.raises(ValueError, match="demand must be"):
+        s.solve(st, demand=np.zeros(3))
+    with pytest.raises(ValueError, match="demand must be"):
+        s.solve(st, demand=np.full(model.n, np.nan))
+    with pytest.raises(ValueError, match="residual_weight"):
+        s.solve(st, residual_weight=(0.0, 1.0))

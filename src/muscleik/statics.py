@@ -63,10 +63,16 @@ class StaticsResult:
     active_upper: np.ndarray | None = None
     solve_ms: float = 0.0
     cost: float = 0.0
-    # Internals for the sensitivity.
+    # Root residual actuators (dynamic demand, `residual_weight` given): world-frame force (N)
+    # and moment (N·m, about the root origin); zero when the problem has none.
+    residual_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    residual_moment: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # Internals for the sensitivity (the problem's demand and residual weights: rebuild it).
     x: np.ndarray | None = None
     multipliers: np.ndarray | None = None
     sense: np.ndarray | None = None
+    demand: np.ndarray | None = None
+    residual_weight: tuple | None = None
 
     def grf_vertical(self, model: Model) -> dict[str, float]:
         out = {}
@@ -222,10 +228,14 @@ class Statics:
             forces[front, 2] += a * Fz / len(front)
         return forces
 
-    def problem(self, st: State, mask: np.ndarray):
+    def problem(self, st: State, mask: np.ndarray, demand: np.ndarray | None = None,
+                residual_weight: tuple | None = None):
         """(A, b, lower, upper, rows, n_muscles) of the QP at state `st` with contact `mask`.
 
         `self._ineq(st, mask)` gives the extra inequality rows C x ≤ d (heel pad capacity).
+        `demand` (n,) M q̈ + c adds to the right-hand side (B f + J_cᵀλ [+ r] = demand − τ_g);
+        `residual_weight` appends the six root residual unknowns r (free, last columns) whose
+        rows are the root's (contact ground model only).
         """
         m = self.model
         nm = len(m.muscle_names)
@@ -243,12 +253,22 @@ class Statics:
             lower = np.concatenate([st.f_min, np.zeros(nb)])
             upper = np.concatenate([st.f_max, np.full(nb, np.inf)])
             rows = np.arange(m.n)
+            if demand is not None:
+                b = b + demand
+            if residual_weight is not None:
+                R = np.zeros((m.n, m.n_root))
+                R[: m.n_root] = np.eye(m.n_root)
+                A = np.hstack([A, R])
+                lower = np.concatenate([lower, np.full(m.n_root, -np.inf)])
+                upper = np.concatenate([upper, np.full(m.n_root, np.inf)])
         else:
+            if residual_weight is not None:
+                raise ValueError("root residuals need the contact ground model (prescribed solves the joint rows only)")
             F = self.prescribed_contact_forces(st, mask)
             tau_c = np.einsum("kin,ki->n", st.J_contact, F)
             rows = np.arange(m.n_root, m.n)
             A = st.B[rows]
-            b = (st.tau_required - tau_c)[rows]
+            b = (st.tau_required - tau_c + (0.0 if demand is None else demand))[rows]
             lower, upper = st.f_min.copy(), st.f_max.copy()
         return A, b, lower, upper, rows, nm
 
@@ -268,26 +288,55 @@ class Statics:
             return np.zeros((0, nx)), np.zeros(0)
         return np.array(rows), np.array(rhs)
 
-    def _hessian(self, nx: int, nm: int) -> np.ndarray:
+    def _hessian(self, nx: int, nm: int, residual_weight: tuple | None = None) -> np.ndarray:
         h = np.full(nx, self.contact_weight)
         h[:nm] = 1.0 / self.model.muscle_area**2
+        if residual_weight is not None:  # cost Σ (r / w)²: w in N for forces, N·m for moments
+            wf, wm = residual_weight
+            h[nx - 6: nx - 3] = 1.0 / wf**2
+            h[nx - 3:] = 1.0 / wm**2
         return h
 
+    def _residual_weights(self, residual_weight) -> tuple | None:
+        if residual_weight is None:
+            return None
+        if not self.model.has_root:
+            raise ValueError("root residuals need a model with a free root joint")
+        w = np.atleast_1d(np.asarray(residual_weight, float))
+        if w.size == 1:
+            w = np.repeat(w, 2)
+        if w.shape != (2,) or not np.all(np.isfinite(w)) or not np.all(w > 0):
+            raise ValueError(f"residual_weight must be one or two positive numbers (N, N·m), got {residual_weight!r}")
+        return (float(w[0]), float(w[1]))
+
     # ------------------------------------------------------------------ solve
-    def solve(self, st: State, mask: np.ndarray | None = None, *, warm: bool = True) -> StaticsResult:
-        """Static optimisation at `st`. `mask`: contact points allowed to carry force."""
+    def solve(self, st: State, mask: np.ndarray | None = None, *, warm: bool = True,
+              demand: np.ndarray | None = None, residual_weight=None) -> StaticsResult:
+        """Static optimisation at `st`. `mask`: contact points allowed to carry force.
+
+        Dynamic use (timed input): `demand` (n,) = M q̈ + c(q, q̇) in independent coordinates
+        (`muscleik.dynamics`), so that B f + J_cᵀλ + r = demand − τ_gravity; `residual_weight`
+        (w_F N, w_M N·m, or one number for both) adds six root residual unknowns r with cost
+        Σ(r/w)² (OpenSim's residual actuators), reported as `residual_force`/`residual_moment`.
+        None/None is the static problem, unchanged.
+        """
         m = self.model
         t0 = time.perf_counter()
         if mask is None:
             mask = self.contact_mask(st)
-        A, b, lower, upper, rows, nm = self.problem(st, mask)
+        if demand is not None:
+            demand = np.asarray(demand, float)
+            if demand.shape != (m.n,) or not np.isfinite(demand).all():
+                raise ValueError(f"demand must be {m.n} finite generalised forces (N, N·m), got shape {demand.shape}")
+        rw = self._residual_weights(residual_weight)
+        A, b, lower, upper, rows, nm = self.problem(st, mask, demand, rw)
         nx = A.shape[1]
-        if self._H is None or self._H[0] != (nx, nm):
-            h = self._hessian(nx, nm)
-            self._H = ((nx, nm), h, np.diag(h))
+        if self._H is None or self._H[0] != (nx, nm, rw):
+            h = self._hessian(nx, nm, rw)
+            self._H = ((nx, nm, rw), h, np.diag(h))
         h, H = self._H[1], self._H[2]
         C, dvec = self._ineq(st, mask, nx, nm)
-        key = (self.ground, nx, mask.tobytes())
+        key = (self.ground, nx, mask.tobytes(), rw is not None)
         ne = A.shape[0]
         sense = np.zeros(nx + ne + len(dvec), dtype=np.int32)
         sense[nx:nx + ne] = _EQ
@@ -337,8 +386,15 @@ class Statics:
         if len(dvec):
             new_sense[nx + ne:] = np.where(np.abs(C @ x - dvec) <= 1e-7 * np.maximum(1, np.abs(dvec)), _ACTIVE, 0)
         self._warm = (key, new_sense)
+        res_f, res_m = np.zeros(3), np.zeros(3)
+        nr = m.n_root if rw is not None else 0
+        if rw is not None:
+            Rroot = np.zeros(9)
+            mujoco.mju_quat2Mat(Rroot, st.qpos[3:7])
+            res_f = x[nx - 6: nx - 3].copy()
+            res_m = Rroot.reshape(3, 3) @ x[nx - 3:]  # free-joint rotation rows are body-frame moments
         if self.ground == "contact":
-            beta = x[nm:].reshape(-1, 4)
+            beta = x[nm:nx - nr].reshape(-1, 4)
             bmask = mask & ~self._is_heel if self.heel_spring > 0 else mask
             cf[np.flatnonzero(bmask)] = beta @ self.D.T
             cf += self.heel_spring_forces(st)
@@ -349,7 +405,8 @@ class Statics:
         residual = float(np.abs(A @ x - b).max())
         return StaticsResult(True, x[:nm].copy(), mask.copy(), cf, residual, base_res, self.ground, "optimal",
                              active_lower=at_lo[:nm], active_upper=at_up[:nm], solve_ms=ms,
-                             cost=float(0.5 * np.sum(h * x * x)), x=x, multipliers=lam, sense=new_sense)
+                             cost=float(0.5 * np.sum(h * x * x)), residual_force=res_f, residual_moment=res_m,
+                             x=x, multipliers=lam, sense=new_sense, demand=demand, residual_weight=rw)
 
     def _infeasible(self, st, mask, A, b, lower, upper, rows, nm, ms, flag) -> StaticsResult:
         """Least-squares relaxation: which DOFs the muscles (and ground) cannot hold, by how much."""
@@ -444,7 +501,8 @@ class Statics:
         cols = np.empty(nx, dtype=int)
         cols[:nm] = self._muscle_branch
         pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)
-        cols[nm:] = np.repeat(self._contact_branch[pts], 4)
+        cols[nm:nm + 4 * len(pts)] = np.repeat(self._contact_branch[pts], 4)
+        cols[nm + 4 * len(pts):] = -1  # root residual columns (dynamic demand): the root's
         heel_rows = [self._contact_branch[i] for i in pts if self._is_heel[i]] if self.heel_pad > 0 else []
         rows = np.concatenate([self._row_branch, np.array(heel_rows, dtype=int)[act] if len(heel_rows) else np.zeros(0, int)])
         assert len(rows) == nrows
@@ -509,7 +567,7 @@ class Statics:
         if st is None:
             st = m.evaluate(q)
         mask = res.contact_mask
-        A, b, lower, upper, rows, nm = self.problem(st, mask)
+        A, b, lower, upper, rows, nm = self.problem(st, mask, res.demand, res.residual_weight)
         nx = A.shape[1]
         C, dvec = self._ineq(st, mask, nx, nm)
         act = (res.sense[nx + A.shape[0]:] & _ACTIVE).astype(bool) if len(dvec) else np.zeros(0, bool)
@@ -546,7 +604,8 @@ class Statics:
             e = np.zeros(m.n)
             e[list(group)] = step
             stp = m.evaluate(m.integrate(q, e), bounds=False)
-            A2, b2, _, _, _, _ = self.problem(stp, mask)
+            # the demand is held constant over a step (it comes from the clip's timing)
+            A2, b2, _, _, _, _ = self.problem(stp, mask, res.demand, res.residual_weight)
             C2, d2 = self._ineq(stp, mask, nx, nm)
             A2 = np.vstack([A2, C2[act]])
             b2 = np.concatenate([b2, d2[act]])
@@ -572,7 +631,7 @@ class Statics:
                     db[3:6] = root_grav[:, c]
                     db_out[j] = db
         return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
-                                  n_muscles=nm, hessian=self._hessian(nx, nm), dA=dA_out, db=db_out,
+                                  n_muscles=nm, hessian=self._hessian(nx, nm, res.residual_weight), dA=dA_out, db=db_out,
                                   dbound=dbound_out)
 
     def sensitivity(self, q: np.ndarray, res: StaticsResult, st: State | None = None, *,
