@@ -202,6 +202,51 @@ class Bus(abc.ABC):
         self.close()
 
 
+# --------------------------------------------------------------------------- parameters
+@dataclass(frozen=True)
+class BusParameter:
+    """One key of a rig config's `bus:` section: its type ("str", "int", "number", "bool",
+    "str|int"), whether it must be given, and for numbers whether it must be > 0 (or >= 0)."""
+
+    type: str
+    required: bool = False
+    positive: bool = False
+    non_negative: bool = False
+    help: str = ""
+
+
+# What each driver accepts in `bus:` (besides `driver`). A driver registered without a schema
+# takes its parameters unchecked.
+_PARAMETERS: dict[str, dict[str, BusParameter]] = {
+    "dynamixel": {
+        "port": BusParameter("str", required=True, help="serial device, e.g. /dev/ttyUSB0"),
+        "baud": BusParameter("int", positive=True, help="bit/s, e.g. 4000000"),
+        "protocol": BusParameter("number", help="2.0 (the only one supported)"),
+        "timeout_ms": BusParameter("number", positive=True, help="reply timeout"),
+        "fast_sync_read": BusParameter("bool"),
+        "signal_handlers": BusParameter("bool"),
+        "raise_on_hardware_error": BusParameter("bool"),
+    },
+    "can-mit": {
+        "interface": BusParameter("str", help="python-can interface, e.g. socketcan"),
+        "channel": BusParameter("str|int", required=True, help="e.g. can0"),
+        "bitrate": BusParameter("int", positive=True, help="bit/s, e.g. 1000000"),
+        "reply_timeout_ms": BusParameter("number", positive=True),
+        "master_id": BusParameter("int", non_negative=True),
+        "handle_signals": BusParameter("bool"),
+        # passed on to python-can
+        "fd": BusParameter("bool"),
+        "data_bitrate": BusParameter("int", positive=True),
+        "receive_own_messages": BusParameter("bool"),
+    },
+}
+
+
+def bus_parameters(name: str) -> dict[str, BusParameter] | None:
+    """The `bus:` keys driver `name` accepts, or None when it declared none (unchecked)."""
+    return _PARAMETERS.get(name)
+
+
 # --------------------------------------------------------------------------- registry
 _REGISTRY: dict[str, Callable[..., Bus] | str] = {
     # Lazy entries: "module:attribute", imported on first use so that a missing optional
@@ -211,9 +256,13 @@ _REGISTRY: dict[str, Callable[..., Bus] | str] = {
 }
 
 
-def register_bus(name: str, factory: Callable[..., Bus] | str) -> None:
-    """Register a driver by name: a class/factory or a lazy "module:attribute" string."""
+def register_bus(name: str, factory: Callable[..., Bus] | str,
+                 parameters: Mapping[str, BusParameter] | None = None) -> None:
+    """Register a driver by name: a class/factory or a lazy "module:attribute" string, and the
+    `bus:` keys it accepts (checked when a rig config is loaded)."""
     _REGISTRY[name] = factory
+    if parameters is not None:
+        _PARAMETERS[name] = dict(parameters)
 
 
 def available_buses() -> list[str]:

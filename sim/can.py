@@ -241,6 +241,11 @@ class CanTwin:
         self._thread.start()
         return self
 
+    def set_origin(self, t: float) -> None:
+        """Count the faults' `at_s` from `t` (time.monotonic() s) instead of the start: the
+        control loop passes its origin, so injections share the loop's clock."""
+        self._t0 = float(t)
+
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:

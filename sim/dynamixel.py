@@ -285,6 +285,11 @@ class Emulator:
     def clear_faults(self) -> None:
         self.faults.clear()
 
+    def set_origin(self, t: float) -> None:
+        """Count fault times (`at_s`) from `t` (the clock's seconds) instead of the start: the
+        control loop calls this at its first tick, so injections share the loop's clock."""
+        self.start = float(t)
+
     def _active(self, now: float, servo_id: int, kind: str) -> FaultSpec | None:
         if not self.faults:
             return None
@@ -608,6 +613,9 @@ def _control(emu: Emulator, msg: tuple, reply) -> bool:
         elif op == "clear_faults":
             emu.clear_faults()
             reply(None)
+        elif op == "origin":
+            emu.set_origin(msg[1])
+            reply(None)
         elif op == "get":
             s = emu.servos[msg[1]]
             s.update(emu.clock())
@@ -708,6 +716,11 @@ class DynamixelTwin:
 
     def clear_faults(self) -> None:
         self._call("clear_faults")
+
+    def set_origin(self, t: float) -> None:
+        """Count the faults' `at_s` from `t` (time.monotonic() s, the same clock in the
+        emulator's process) from now on: pass the control loop's origin."""
+        self._call("origin", float(t))
 
     def value(self, servo_id: int, name: str) -> int:
         return self._call("get", servo_id, name)

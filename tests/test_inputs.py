@@ -354,3 +354,96 @@ def test_spacemouse_input_without_the_library_says_what_to_install():
         pytest.skip("pyspacemouse installed: the message for a missing library cannot be shown")
     with pytest.raises(RuntimeError, match=r"muscleik\[spacemouse\]"):
         open_input("spacemouse")
+
+
+# ----------------------------------------------------------------------------- UDP: e-stop, hostile datagrams, seq
+@pytest.mark.parametrize("payload", [
+    b'{"estop": true}',                                    # no pelvis
+    b'{"estop": true, "pelvis": [null, null, null]}',     # every axis free
+    b'{"estop": true, "pelvis": [0, 0, 0], "bogus": 1}',  # unknown key
+    b'{"estop": true, "pelvis": [0, 0, 0], "seq": 1}',    # old seq (the sender is at 10)
+    b'{"pelvis": [1, 2, "estop"], "estop": true',          # not even JSON
+], ids=["no-pelvis", "null-pelvis", "unknown-key", "old-seq", "broken-json"])
+def test_udp_estop_honoured_whatever_else_the_datagram_holds(udp, payload):
+    src, send = udp
+    send(json.dumps({"pelvis": [0, 0, 0], "seq": 10}).encode())
+    assert not _read_until(src, lambda t: t is not None).estop
+    send(payload)
+    assert _read_until(src, lambda t: t is not None and t.estop) is not None
+    send(json.dumps({"pelvis": [0.01, 0, 0], "seq": 11}).encode())  # a valid message afterwards
+    time.sleep(0.05)
+    assert src.read().estop  # the e-stop stays latched
+    assert src.stats()["estop_requests"] == 1
+
+
+def test_udp_hostile_datagrams_are_bad_messages_not_exceptions(udp):
+    src, send = udp
+    huge = b'{"pelvis": [1' + b"0" * 400 + b', 0, 0]}'        # OverflowError in float()
+    deep = b"[" * 1000 + b"]" * 1000                            # RecursionError in json.loads
+    deep_obj = b'{"pelvis": [0, 0, 0], "feet": {"left": [[[[[[1]]]]], 0, 0]}}'
+    big_seq = b'{"pelvis": [0, 0, 0], "seq": 1' + b"0" * 300 + b"}"
+    for p in (huge, deep, deep_obj, big_seq):
+        send(p)
+    _read_until(src, lambda t: src.received >= 4, timeout=1.0)
+    assert src.bad_messages == 4 and src.received == 4
+
+
+def test_udp_sender_restarting_seq_is_followed_but_replays_are_not(monkeypatch):
+    now = [100.0]
+    src = UdpSource(port=0, clock=lambda: now[0])
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        def send_read(x, seq):
+            tx.sendto(json.dumps({"pelvis": [x, 0, 0], "seq": seq}).encode(), src.address)
+            return _read_until(src, lambda t: t is not None or src.received >= n_sent[0], timeout=0.5)
+
+        n_sent = [0]
+        for seq, x in ((500, 0.01), (501, 0.02)):
+            n_sent[0] += 1
+            assert send_read(x, seq).pelvis_offset[0] == pytest.approx(x)
+        n_sent[0] += 1
+        assert send_read(0.03, 490) is None and src.out_of_order == 1  # a replay, dropped
+        n_sent[0] += 1
+        got = send_read(0.04, 1)  # far below: the sender restarted its count
+        assert got is not None and got.pelvis_offset[0] == pytest.approx(0.04) and src.seq_restarts == 1
+        n_sent[0] += 1
+        assert send_read(0.05, 2).pelvis_offset[0] == pytest.approx(0.05)
+        now[0] += 1.0  # silent for a second: a restart that begins just below the last seq
+        n_sent[0] += 1
+        assert send_read(0.06, 1).pelvis_offset[0] == pytest.approx(0.06) and src.seq_restarts == 2
+    finally:
+        tx.close()
+        src.close()
+
+
+@pytest.mark.parametrize("arg,needle", [("99999", "0..65535"), ("-1", "0..65535"), ("x", "a number")])
+def test_udp_bad_port_is_a_clear_error(arg, needle):
+    with pytest.raises(ValueError, match=needle):
+        open_input(f"udp:{arg}")
+
+
+def test_udp_port_in_use_is_a_clear_error():
+    a = open_input("udp:0")
+    try:
+        with pytest.raises(ValueError, match="cannot listen"):
+            open_input(f"udp:{a.port}")
+    finally:
+        a.close()
+
+
+def test_trajectory_speed_scales_time():
+    traj = parse_trajectory({"interpolation": "linear", "keyframes": [{"t": 0, "pelvis": [0, 0, 0]},
+                                                                      {"t": 1, "pelvis": [0, 0, -0.1]}]})
+    now = [0.0]
+    src = open_input("trajectory:squat", clock=lambda: now[0], speed=0.25)
+    src.trajectory = traj
+    src.read()
+    now[0] = 2.0  # 2 s at quarter speed = 0.5 s of the trajectory
+    assert src.read().pelvis_offset[2] == pytest.approx(-0.05)
+    assert not src.finished
+    now[0] = 4.0
+    src.read()
+    assert src.finished
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="speed"):
+            open_input("trajectory:squat", speed=bad)

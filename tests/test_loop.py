@@ -263,7 +263,8 @@ def _sim_run(rig, faults=(), duration=None, tmp_path=None, traj=None):
     with twin:
         bus = create_bus(rig.bus.driver, specs, **{**rig.bus.params, **twin.bus_params})
         stats = ControlLoop(rig, bus, FakeSolver(rig.human_joints), TrajectorySource(traj or quick_squat()),
-                            LoopOptions(duration_s=duration, record=rec, startup_speed=0.5)).run()
+                            LoopOptions(duration_s=duration, record=rec, startup_speed=0.5,
+                                        on_origin=twin.set_origin)).run()
         torque_after = _twin_torque(rig, twin)
     return stats, torque_after, rec
 
@@ -549,3 +550,152 @@ def test_adapter_gone_mid_run_still_returns_summary(tmp_path):
     assert any("disable_torque" in f["message"] for f in stats["faults"])
     assert bus.calls[-2:] == ["disable", "close"]
     assert len(rec.read_text().splitlines()) == 1 + 20
+
+
+# ----------------------------------------------------------------------------- one clock
+CLOCK_FAULTS = [(DXL, "no-reply:id=3:at=1.2"), (CAN, "no-reply:id=3:at=1.2"), (DXL, "hw-error:id=4:at=0.9")]
+
+
+@pytest.mark.parametrize("rig,fault", CLOCK_FAULTS, ids=["dynamixel-no-reply", "can-no-reply", "dynamixel-hw-error"])
+def test_fault_injected_at_t_appears_at_t_in_summary_and_recording(rig, fault, tmp_path):
+    """Injection `at`, the fault's time_s and the recording's t_s share the loop's origin: the
+    fault is detected in the first tick starting after t (± one tick), and the last recorded
+    row is the tick just before it."""
+    at = float(fault.rsplit("at=", 1)[1])
+    stats, _, rec = _sim_run(rig, [fault], duration=3.0, tmp_path=tmp_path)
+    period = 1.0 / stats["target_rate_hz"]
+    f = stats["faults"][0]
+    assert at - period <= f["time_s"] <= at + period, (f, at)
+    _, rows = read_record(rec)
+    t = np.array([float(r[0]) for r in rows])
+    assert t[0] == pytest.approx(0.0, abs=period)  # the recording starts at the origin
+    assert at - 2 * period <= t[-1] <= at, (t[-1], at)
+    assert f["tick"] == len(rows)  # the detecting tick is the first one not recorded
+    assert f["time_s"] > t[-1]
+
+
+# ----------------------------------------------------------------------------- hostile input and CLI errors
+class RaisingSource:
+    """An input whose read() raises (a bug in a source must not end the loop)."""
+
+    finished = False
+
+    def __init__(self):
+        self.n = 0
+
+    def read(self):
+        self.n += 1
+        if self.n % 3 == 0:
+            raise OverflowError("int too large to convert to float")
+        return Targets(pelvis_offset=np.array([0.0, 0.0, -0.05]), stamp=time.monotonic())
+
+    def close(self):
+        pass
+
+
+def test_input_that_raises_is_counted_not_fatal():
+    bus = FakeBus(DXL.actuator_specs())
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), RaisingSource(),
+                        LoopOptions(rate_hz=200, duration_s=0.5, startup_speed=1.0)).run()
+    assert stats["stop_reason"] == "duration" and stats["faults"] == []
+    assert stats["input_errors"] >= 20 and stats["torque_off_at_exit"]
+
+
+def test_udp_loop_summary_counts_bad_messages_and_honours_estop_in_a_bad_datagram(tmp_path):
+    import socket
+
+    from muscleik.inputs import UdpSource
+
+    src = UdpSource(port=0)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    bus = FakeBus(DXL.actuator_specs())
+    loop = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), src,
+                       LoopOptions(rate_hz=200, duration_s=5.0, startup_speed=1.0))
+    import threading
+
+    def sender():
+        for k in range(30):
+            tx.sendto(json.dumps({"pelvis": [0, 0, -0.05], "seq": k}).encode(), src.address)
+            if k == 10:
+                tx.sendto(b'{"pelvis": [1' + b"0" * 400 + b", 0, 0]}", src.address)
+                tx.sendto(b"[" * 1000 + b"]" * 1000, src.address)
+            time.sleep(0.01)
+        tx.sendto(b'{"estop": true}', src.address)  # no pelvis: still an e-stop
+        for k in range(30, 60):  # the rig must not go back to tracking
+            tx.sendto(json.dumps({"pelvis": [0, 0, -0.05], "seq": k}).encode(), src.address)
+            time.sleep(0.01)
+
+    th = threading.Thread(target=sender)
+    th.start()
+    stats = loop.run()
+    th.join()
+    tx.close()
+    assert stats["stop_reason"] == "estop" and stats["torque_off_at_exit"]
+    assert stats["input_stats"]["bad_messages"] == 3  # the e-stop datagram has no pelvis: bad, yet honoured
+    assert stats["modes"]["estop"] == 1
+
+
+@pytest.fixture
+def any_ik(monkeypatch):
+    import muscleik.commands.rig as cmd
+
+    made = []
+
+    def make(criterion, rate, model=None):
+        made.append(criterion)
+        return FakeSolver(DXL.human_joints)
+
+    monkeypatch.setattr(cmd, "make_solver", make)
+    return made
+
+
+def test_cli_run_argument_errors_are_messages(tmp_path, any_ik, capsys):
+    from muscleik.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["run", "dynamixel_leg", "--sim", "--input", "trajectory:squat", "--criterion", "nonsense"])
+    assert e.value.code == 2 and "invalid choice: 'nonsense'" in capsys.readouterr().err
+    assert main(["run", "dynamixel_leg", "--sim", "--input", "udp:99999"]) == 2
+    assert "0..65535" in capsys.readouterr().err
+    for flag, value in (("--speed", "0"), ("--speed", "nan"), ("--rate", "-5"), ("--duration", "inf")):
+        assert main(["run", "dynamixel_leg", "--sim", "--input", "trajectory:squat", flag, value]) == 2
+        assert f"{flag} must be a finite number > 0" in capsys.readouterr().err
+
+
+def test_cli_run_help_lists_every_input(capsys):
+    from muscleik.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    for prefix in ("trajectory:", "mocap:", "gamepad", "spacemouse", "udp"):
+        assert prefix in out
+
+
+def test_cli_run_udp_0_prints_the_bound_port_and_json_is_strict(any_ik, capsys):
+    from muscleik.cli import main
+
+    rc = main(["run", "dynamixel_leg", "--sim", "--input", "udp:0", "--duration", "0.5", "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0
+    port = int(cap.err.split("127.0.0.1:")[1].split()[0])
+    assert 0 < port < 65536
+    # no input ever arrived: the IK timing percentiles are NaN inside, null in strict JSON
+    stats = json.loads(cap.out, parse_constant=lambda c: pytest.fail(f"bare {c} in --json output"))
+    assert stats["ik_ms"]["median"] is None
+
+
+def test_cli_run_quarter_speed_trajectory_is_slower(tmp_path, any_ik, capsys):
+    from muscleik.cli import main
+
+    traj = _squat_file(tmp_path)  # 1.5 s long
+    stamps = {}
+    for speed in ("1", "0.25"):
+        rec = tmp_path / f"run{speed}.csv"
+        assert main(["run", "dynamixel_leg", "--sim", "--input", f"trajectory:{traj}", "--speed", speed,
+                     "--record", str(rec), "--json"]) == 0
+        stats = json.loads(capsys.readouterr().out)
+        _, rows = read_record(rec)
+        stamps[speed] = float(rows[-1][0]) - stats["tracking_started_s"]
+    assert stamps["1"] == pytest.approx(1.5, abs=0.1)
+    assert stamps["0.25"] == pytest.approx(6.0, abs=0.3)

@@ -431,3 +431,30 @@ def test_run_plays_a_clip_on_the_simulated_rig(model, truth, tmp_path, capsys):
     assert rc == 0, out["faults"]
     assert out["torque_off_at_exit"] and out["ticks"] > 20
     assert out["max_tracking_error_rad"] < 0.2
+
+
+# ----------------------------------------------------------------------------- CLI errors, before any work
+def test_cli_retarget_argument_errors_before_work(tmp_path, capsys, monkeypatch):
+    import socket
+
+    import muscleik.retarget.core as core
+    from muscleik.cli import main
+
+    def no_work(*a, **k):
+        raise AssertionError("the arguments should have been refused before retargeting")
+
+    monkeypatch.setattr(core, "retarget", no_work)
+    clip = tmp_path / "walk.bvh"
+    clip.write_text("HIERARCHY\n")
+    existing = tmp_path / "taken.txt"
+    existing.write_text("x")
+    assert main(["retarget", str(clip), "-o", str(existing)]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+    assert main(["retarget", str(clip), "-o", str(tmp_path / "out"), "--scale", "-1"]) == 2
+    assert "--scale" in capsys.readouterr().err
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nothing listens there now
+    assert main(["retarget", str(tmp_path), "-o", str(tmp_path / "out"), "--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
+    assert "cannot reach the Dask scheduler" in capsys.readouterr().err

@@ -170,3 +170,58 @@ def test_human_joint_table():
     assert HUMAN_JOINTS["knee_angle_l"] == (0.0, 2.094)
     assert HUMAN_JOINTS["hip_flexion_r"] == (-0.524, 2.094)
     assert all(lo < hi and math.isfinite(lo) for lo, hi in HUMAN_JOINTS.values())
+
+
+def _can_base() -> dict:
+    return yaml.safe_load(Path(load_rig("can_leg", calibration=False).path).read_text())
+
+
+BAD_BUS = [
+    ("dxl misspelt baud", _base, lambda b: b.update(baudrate=b.pop("baud")), "bus.baudrate: unknown key"),
+    ("dxl missing port", _base, lambda b: b.pop("port"), "bus.port: missing"),
+    ("dxl baud not a number", _base, lambda b: b.update(baud="fast"), "bus.baud: expected an integer, got 'fast'"),
+    ("dxl negative baud", _base, lambda b: b.update(baud=-9600), "bus.baud: must be > 0"),
+    ("dxl port not a string", _base, lambda b: b.update(port=3), "bus.port: expected a non-empty string"),
+    ("dxl flag not a bool", _base, lambda b: b.update(fast_sync_read="yes"), "bus.fast_sync_read: expected true or false"),
+    ("can misspelt bitrate", _can_base, lambda b: b.update(bit_rate=b.pop("bitrate")), "bus.bit_rate: unknown key"),
+    ("can missing channel", _can_base, lambda b: b.pop("channel"), "bus.channel: missing"),
+    ("can bitrate text", _can_base, lambda b: b.update(bitrate="1M"), "bus.bitrate: expected an integer"),
+    ("can timeout", _can_base, lambda b: b.update(reply_timeout_ms=0), "bus.reply_timeout_ms: must be > 0"),
+]
+
+
+@pytest.mark.parametrize("label,base,mutate,expected", BAD_BUS, ids=[b[0] for b in BAD_BUS])
+def test_bad_bus_section_pointed_error(tmp_path, label, base, mutate, expected):
+    d = base()
+    mutate(d["bus"])
+    path = _write(tmp_path, d)
+    with pytest.raises(ConfigError) as e:
+        load_rig(path)
+    assert str(e.value).startswith(f"{path}: ") and expected in str(e.value), str(e.value)
+
+
+def test_bad_bus_section_is_an_error_under_sim_too(tmp_path, capsys):
+    from muscleik.cli import main
+
+    d = _base()
+    d["bus"]["baudrate"] = d["bus"].pop("baud")
+    path = _write(tmp_path, d)
+    assert main(["run", str(path), "--sim", "--input", "trajectory:squat"]) == 2
+    assert f"{path}: bus.baudrate: unknown key" in capsys.readouterr().err
+
+
+def test_registered_driver_declares_its_bus_keys(tmp_path):
+    from muscleik.drivers import register_bus
+    from muscleik.drivers.bus import BusParameter, _PARAMETERS, _REGISTRY
+
+    register_bus("test-bus", "nowhere:Nothing", {"speed": BusParameter("number", required=True)})
+    try:
+        d = _base()
+        d["bus"] = {"driver": "test-bus", "speed": 2}
+        assert load_rig(_write(tmp_path, d)).bus.params == {"speed": 2.0}
+        d["bus"] = {"driver": "test-bus"}
+        with pytest.raises(ConfigError, match="bus.speed: missing"):
+            load_rig(_write(tmp_path, d, "y.yaml"))
+    finally:
+        _REGISTRY.pop("test-bus")
+        _PARAMETERS.pop("test-bus")

@@ -17,9 +17,9 @@ playback): `factory(argument: str, **options) -> TargetSource`.
 from __future__ import annotations
 
 import importlib
-
 import json
 import math
+import re
 import socket
 import threading
 import time
@@ -155,12 +155,17 @@ def load_trajectory(spec: str | Path) -> Trajectory:
 
 
 class TrajectorySource:
-    """Plays a `Trajectory`; its clock starts at the first `read()`. `finished` after the end
-    (the last keyframe is still returned, so a loop may hold it)."""
+    """Plays a `Trajectory` at `speed` × real time (0.25 = a quarter of the written speed); its
+    clock starts at the first `read()`. `finished` after the end (the last keyframe is still
+    returned, so a loop may hold it)."""
 
-    def __init__(self, trajectory: Trajectory, clock: Clock = time.monotonic):
+    def __init__(self, trajectory: Trajectory, clock: Clock = time.monotonic, speed: float = 1.0):
+        speed = float(speed)
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"trajectory input: speed must be a finite number > 0, got {speed}")
         self.trajectory = trajectory
         self.clock = clock
+        self.speed = speed
         self._t0: float | None = None
         self.finished = False
 
@@ -168,7 +173,7 @@ class TrajectorySource:
         now = self.clock()
         if self._t0 is None:
             self._t0 = now
-        t = now - self._t0
+        t = (now - self._t0) * self.speed
         p, r = self.trajectory.sample(t)
         self.finished = t >= self.trajectory.duration
         return Targets(pelvis_offset=p, pelvis_rpy=r, stamp=now)
@@ -183,10 +188,10 @@ class TrajectorySource:
         pass
 
 
-def _open_trajectory(arg: str, clock: Clock = time.monotonic, **_) -> TrajectorySource:
+def _open_trajectory(arg: str, clock: Clock = time.monotonic, speed: float = 1.0, **_) -> TrajectorySource:
     if not arg:
         raise ValueError("trajectory input needs a name or path: trajectory:squat")
-    return TrajectorySource(load_trajectory(arg), clock)
+    return TrajectorySource(load_trajectory(arg), clock, speed)
 
 
 # =========================================================================== gamepad
@@ -522,11 +527,59 @@ def _open_spacemouse(arg: str, **_) -> SpaceMouseSource:
 UDP_DEFAULT_PORT = 9870
 UDP_MAX_BYTES = 2048
 UDP_MAX_OFFSET_M = 0.5
+UDP_MAX_DEPTH = 4  # object -> feet -> side -> list: anything nested deeper is not a message
+SEQ_REPLAY_WINDOW = 64  # a seq at most this far below the last one is a replay (dropped)
+SEQ_RESTART_AFTER_S = 0.5  # ... unless the sender was silent this long (it restarted)
 _UDP_KEYS = {"pelvis", "pelvis_rpy", "feet", "enable", "estop", "seq"}
+# An e-stop request is honoured whatever else the datagram holds; in a datagram that is not
+# even JSON, this pattern is enough (a stop is the safe side of a false positive).
+_ESTOP_TEXT = re.compile(rb'"estop"\s*:\s*true')
 
 
 class BadMessage(ValueError):
     """A UDP datagram that is not a valid targets message."""
+
+
+def _depth(v: Any, limit: int) -> int:
+    """Nesting depth of a decoded JSON value, stopping as soon as it exceeds `limit`."""
+    if isinstance(v, dict):
+        items = v.values()
+    elif isinstance(v, list):
+        items = v
+    else:
+        return 0
+    deepest = 0
+    for x in items:
+        if isinstance(x, (dict, list)):
+            deepest = max(deepest, 1 + _depth(x, limit - 1))
+            if deepest > limit:
+                break
+    return deepest
+
+
+def _decode(payload: bytes) -> Any:
+    """Bytes -> JSON value. Raises BadMessage for anything else: invalid UTF-8 or JSON, numbers
+    too large for a float, nesting the recursive decoder cannot follow."""
+    if len(payload) > UDP_MAX_BYTES:
+        raise BadMessage(f"too large ({len(payload)} > {UDP_MAX_BYTES} bytes)")
+    # json.loads recurses once per '[' or '{': in 2 KiB that can exceed the interpreter's
+    # recursion limit, so deep nesting is refused before decoding.
+    if payload.count(b"[") + payload.count(b"{") > 16:
+        raise BadMessage("too many nested lists or objects")
+    try:
+        return json.loads(payload.decode("utf-8"), parse_constant=lambda c: math.nan)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError, ValueError) as e:
+        raise BadMessage(f"not JSON: {e}") from None
+
+
+def requests_estop(payload: bytes) -> bool:
+    """True when the datagram asks for an e-stop: ``"estop": true`` in a JSON object, whether or
+    not the rest of the message is valid (no pelvis, null pelvis, old seq, unknown keys...)."""
+    try:
+        msg = _decode(payload)
+    except BadMessage:
+        return bool(_ESTOP_TEXT.search(payload[: UDP_MAX_BYTES + 1]))
+    return isinstance(msg, dict) and msg.get("estop") is True
 
 
 def parse_udp_message(payload: bytes, stamp: float) -> Targets:
@@ -534,16 +587,14 @@ def parse_udp_message(payload: bytes, stamp: float) -> Targets:
 
     Format: ``{"pelvis": [x, y, z] (m, null = free axis), "pelvis_rpy": [r, p, y] (rad),
     "feet": {"left"|"right": [x, y, z]}, "enable": bool, "estop": bool, "seq": int}``;
-    only "pelvis" is required. |pelvis| components are limited to 0.5 m.
+    only "pelvis" is required. |pelvis| components are limited to 0.5 m. (An e-stop request
+    stops the rig even in an invalid message: see `requests_estop`.)
     """
-    if len(payload) > UDP_MAX_BYTES:
-        raise BadMessage(f"too large ({len(payload)} > {UDP_MAX_BYTES} bytes)")
-    try:
-        msg = json.loads(payload.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise BadMessage(f"not JSON: {e}") from None
+    msg = _decode(payload)
     if not isinstance(msg, dict):
         raise BadMessage("expected a JSON object")
+    if _depth(msg, UDP_MAX_DEPTH) > UDP_MAX_DEPTH:
+        raise BadMessage("nested too deeply")
     extra = set(msg) - _UDP_KEYS
     if extra:
         raise BadMessage(f"unknown keys {sorted(extra)}")
@@ -557,10 +608,16 @@ def parse_udp_message(payload: bytes, stamp: float) -> Targets:
         for x in v:
             if x is None and allow_null:
                 out.append(math.nan)
-            elif isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-                raise BadMessage(f"{name}: expected finite numbers, got {x!r}")
-            else:
-                out.append(float(x))
+                continue
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                raise BadMessage(f"{name}: expected numbers, got {x!r:.40}")
+            try:
+                f = float(x)  # a JSON integer may have hundreds of digits: OverflowError
+            except OverflowError:
+                f = math.inf
+            if not math.isfinite(f):
+                raise BadMessage(f"{name}: expected finite numbers")
+            out.append(f)
         return np.array(out)
 
     pelvis = vec3(msg["pelvis"], "pelvis", True)
@@ -582,30 +639,66 @@ def parse_udp_message(payload: bytes, stamp: float) -> Targets:
             if not isinstance(msg[k], bool):
                 raise BadMessage(f"{k}: expected true/false")
             flags[k] = msg[k]
-    if "seq" in msg and (isinstance(msg["seq"], bool) or not isinstance(msg["seq"], int)):
-        raise BadMessage("seq: expected an integer")
+    if "seq" in msg and (isinstance(msg["seq"], bool) or not isinstance(msg["seq"], int)
+                         or not -(2**63) <= msg["seq"] < 2**63):
+        raise BadMessage("seq: expected a 64-bit integer")
     return Targets(pelvis_offset=pelvis, pelvis_rpy=rpy, feet=feet, stamp=stamp, **flags)
+
+
+def _estop_targets(stamp: float) -> Targets:
+    return Targets(pelvis_offset=np.full(3, math.nan), stamp=stamp, enable=False, estop=True)
 
 
 class UdpSource:
     """JSON targets on a UDP socket bound to loopback. `read()` drains the socket and returns the
-    newest valid message (None if none arrived). `bad_messages` counts rejected datagrams,
-    `bad_reasons` keeps the last few reasons; a message with a `seq` not above the last one is
-    dropped as out of order."""
+    newest valid message (None if none arrived).
+
+    - An e-stop request (``"estop": true``) latches whatever else the datagram holds; from then
+      on every `read()` returns an e-stop.
+    - `bad_messages` counts rejected datagrams, `bad_reasons` keeps the last few reasons.
+    - `seq` (optional, increasing): a message whose seq is not above the last accepted one is
+      a replay and dropped (`out_of_order`), unless it is more than `SEQ_REPLAY_WINDOW` below it
+      or the sender was silent for `SEQ_RESTART_AFTER_S`: then the sender restarted, its new
+      sequence is accepted (`seq_restarts`).
+    `stats()` gives these counters (the loop puts them in its summary).
+    """
 
     def __init__(self, port: int = UDP_DEFAULT_PORT, host: str = "127.0.0.1", clock: Clock = time.monotonic):
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ValueError(f"udp input: port must be 0..65535, got {port!r}")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((host, port))
+        try:
+            self.sock.bind((host, port))
+        except OSError as e:
+            self.sock.close()
+            raise ValueError(f"udp input: cannot listen on {host}:{port}: {e.strerror or e}") from None
         self.sock.setblocking(False)
         self.address = self.sock.getsockname()
         self.clock = clock
         self.received = 0
         self.bad_messages = 0
         self.out_of_order = 0
+        self.seq_restarts = 0
+        self.estop_requests = 0
         self.bad_reasons: list[str] = []
         self._last_seq: int | None = None
+        self._last_seq_t = -math.inf
         self._estop = False
         self.finished = False
+
+    @property
+    def port(self) -> int:
+        return int(self.address[1])
+
+    def _accept_seq(self, seq: int, now: float) -> bool:
+        last = self._last_seq
+        if last is not None and seq <= last:
+            if last - seq <= SEQ_REPLAY_WINDOW and now - self._last_seq_t < SEQ_RESTART_AFTER_S:
+                self.out_of_order += 1
+                return False
+            self.seq_restarts += 1
+        self._last_seq, self._last_seq_t = seq, now
+        return True
 
     def read(self) -> Targets | None:
         latest = None
@@ -618,23 +711,29 @@ class UdpSource:
             except OSError:
                 break
             self.received += 1
+            now = self.clock()
+            if requests_estop(payload):
+                self.estop_requests += 1
+                self._estop = True
             try:
-                t = parse_udp_message(payload, self.clock())
-                seq = json.loads(payload).get("seq")
+                t = parse_udp_message(payload, now)
             except BadMessage as e:
                 self.bad_messages += 1
-                self.bad_reasons = (self.bad_reasons + [str(e)])[-10:]
+                self.bad_reasons = (self.bad_reasons + [str(e)[:200]])[-10:]
                 continue
-            if seq is not None:
-                if self._last_seq is not None and seq <= self._last_seq:
-                    self.out_of_order += 1
-                    continue
-                self._last_seq = seq
-            self._estop = self._estop or t.estop
+            seq = _decode(payload).get("seq")
+            if seq is not None and not self._accept_seq(seq, now):
+                continue
             latest = t
-        if latest is not None and self._estop and not latest.estop:
-            latest = Targets(latest.pelvis_offset, latest.pelvis_rpy, latest.feet, latest.stamp, latest.enable, True)
+        if self._estop:
+            return _estop_targets(self.clock() if latest is None else latest.stamp)
         return latest
+
+    def stats(self) -> dict[str, Any]:
+        """Counters for the loop's summary."""
+        return {"received": self.received, "bad_messages": self.bad_messages, "out_of_order": self.out_of_order,
+                "seq_restarts": self.seq_restarts, "estop_requests": self.estop_requests,
+                "last_bad_reasons": list(self.bad_reasons[-3:])}
 
     def close(self) -> None:
         self.sock.close()
@@ -652,4 +751,3 @@ register_input("trajectory", _open_trajectory)
 register_input("gamepad", _open_gamepad)
 register_input("udp", _open_udp)
 register_input("spacemouse", _open_spacemouse)
-

@@ -10,18 +10,23 @@ limits; set every goal to the present position before enabling torque; ramp slow
 solver's start posture before following the input. Stop: duration reached, a finite input
 finished, the input's e-stop, SIGINT or SIGTERM — torque is then disabled. A `BusError` stops
 commanding at once, disables torque on what still answers and is reported with the actuator ID.
+
+One clock: the origin (t = 0) is the loop's first tick, taken from `time.monotonic()` right
+after torque on. The recording's `t_s`, every fault's `time_s` (the start of the tick that
+detected it) and `tick`, and `LoopOptions.on_origin` (a simulated twin counts its injected
+faults' `at` times from there) all use it; a fault before the first tick has `time_s` None and
+`tick` None. An input whose `read()` raises is counted (`input_errors`) and treated as silent.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import signal
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -29,6 +34,7 @@ from muscleik.drivers import Bus, BusError
 from muscleik.inputs import TargetSource
 from muscleik.rig import RigConfig
 from muscleik.safety import SafetyFilter, SafetyLimits
+from muscleik.strict_json import dumps
 from muscleik.targets import PostureSolver, Targets
 
 
@@ -59,6 +65,10 @@ class LoopOptions:
     record: Path | str | None = None
     flush_every: int = 1
     handle_signals: bool = True
+    on_origin: Callable[[float], None] | None = None  # called with the origin, time.monotonic() s
+    # after each tick: (IK posture or None, measured posture, targets or None), rad in rig
+    # joint order; an exception turns it off for the rest of the run (a view must not stop a rig)
+    on_tick: Callable[[np.ndarray | None, np.ndarray, Targets | None], None] | None = None
 
 
 class Recorder:
@@ -122,6 +132,9 @@ class ControlLoop:
         self._to_bus = np.array([rig.ids.index(i) for i in bus.ids])
         self._stop_reason: str | None = None
         self.faults: list[dict[str, Any]] = []
+        self.origin: float | None = None  # time.monotonic() of the first tick
+        self._tick_start: float | None = None
+        self._tick = 0
 
     # ------------------------------------------------------------------ control
     def request_stop(self, reason: str) -> None:
@@ -132,8 +145,11 @@ class ControlLoop:
     def _on_signal(self, signum, _frame) -> None:
         self.request_stop(signal.Signals(signum).name)
 
-    def _fault(self, t0: float, kind: str, message: str, actuator_id: int | None) -> None:
-        self.faults.append({"time_s": round(time.perf_counter() - t0, 6), "actuator_id": actuator_id,
+    def _fault(self, kind: str, message: str, actuator_id: int | None) -> None:
+        """Record a fault at the start of the current tick (None before the first tick)."""
+        at = None if self._tick_start is None else round(self._tick_start - self.origin, 6)
+        tick = None if self._tick_start is None else self._tick
+        self.faults.append({"time_s": at, "tick": tick, "actuator_id": actuator_id,
                             "kind": kind, "message": message})
 
     def _rig_order(self, state) -> np.ndarray:
@@ -145,11 +161,10 @@ class ControlLoop:
         """Run until a stop condition; returns the statistics dict (see module docstring)."""
         opts = self.options
         installed: dict[int, Any] = {}
-        t0 = time.perf_counter()
         tick_ms: list[float] = []
         ik_ms: list[float] = []
         stats: dict[str, Any] = {"ticks": 0, "overruns": 0, "modes": {}, "rejected_postures": 0,
-                                 "solver_errors": 0, "ik_status": {}, "max_tracking_error_rad": 0.0}
+                                 "solver_errors": 0, "input_errors": 0, "ik_status": {}, "max_tracking_error_rad": 0.0}
         recorder: Recorder | None = None
         opened = False
         torque_off = False
@@ -167,17 +182,17 @@ class ControlLoop:
             present = self._startup()
             if opts.record:
                 recorder = Recorder(Path(opts.record), self._columns(), opts.flush_every)
-            elapsed = self._ticks(start, present, t0, stats, tick_ms, ik_ms, recorder)
+            elapsed = self._ticks(start, present, stats, tick_ms, ik_ms, recorder)
         except StartupError as e:
             if self._stop_reason is None:  # else a stop request ended the start-up: not a fault
                 self._stop_reason = "startup refused"
-                self._fault(t0, "startup", str(e), e.actuator_id)
+                self._fault("startup", str(e), e.actuator_id)
         except BusError as e:
             self._stop_reason = "fault"
-            self._fault(t0, e.kind, e.message, e.actuator_id)
+            self._fault(e.kind, e.message, e.actuator_id)
         except OSError as e:  # the port or interface could not be opened or went away
             self._stop_reason = "fault"
-            self._fault(t0, "io", str(e), None)
+            self._fault("io", str(e), None)
         finally:
             for s, h in installed.items():
                 signal.signal(s, h)
@@ -186,13 +201,13 @@ class ControlLoop:
                     unreachable = list(self.bus.disable_torque())
                     torque_off = not unreachable
                 except BusError as e:
-                    self._fault(t0, e.kind, f"disable_torque: {e.message}", e.actuator_id)
+                    self._fault(e.kind, f"disable_torque: {e.message}", e.actuator_id)
                 except OSError as e:  # the adapter itself is gone (pyserial/python-can I/O error)
-                    self._fault(t0, "io", f"disable_torque: {e}", None)
+                    self._fault("io", f"disable_torque: {e}", None)
                 try:
                     self.bus.close()
                 except Exception as e:  # close must not hide the run's result
-                    self._fault(t0, "close", str(e), None)
+                    self._fault("close", str(e), None)
             if recorder:
                 recorder.close()
             try:
@@ -200,6 +215,12 @@ class ControlLoop:
             except Exception:
                 pass
 
+        source_stats = getattr(self.source, "stats", None)
+        if callable(source_stats):
+            try:
+                stats["input_stats"] = source_stats()
+            except Exception:
+                pass
         ticks = stats["ticks"]
         stats.update({
             "rate_hz": ticks / elapsed if elapsed > 0 else 0.0,
@@ -244,7 +265,15 @@ class ControlLoop:
                      f"{j.name}.act_pos", f"{j.name}.vel", f"{j.name}.effort", f"{j.name}.error"]
         return cols
 
-    def _ticks(self, start, present, t0, stats, tick_ms, ik_ms, recorder) -> float:
+    def _read_input(self, stats) -> Targets | None:
+        """The input's newest targets; an input that raises counts as silent (the watchdog acts)."""
+        try:
+            return self.source.read()
+        except Exception:
+            stats["input_errors"] += 1
+            return None
+
+    def _ticks(self, start, present, stats, tick_ms, ik_ms, recorder) -> float:
         opts = self.options
         rig = self.rig
         n = len(rig.joints)
@@ -259,11 +288,16 @@ class ControlLoop:
         idx = None
         modes = stats["modes"]
         ik_status = stats["ik_status"]
-        loop_t0 = time.perf_counter()
+        loop_t0 = time.monotonic()
+        self.origin = loop_t0
+        if opts.on_origin is not None:
+            opts.on_origin(loop_t0)
         next_t = loop_t0
         startup_deadline = loop_t0 + opts.startup_timeout_s
         while True:
-            now = time.perf_counter()
+            now = time.monotonic()
+            self._tick_start = now
+            self._tick = stats["ticks"]
             # ------------------------------------------------ stop conditions
             if self._stop_reason is None:
                 if opts.duration_s is not None and now - loop_t0 >= opts.duration_s:
@@ -283,10 +317,10 @@ class ControlLoop:
                 desired = desired0
                 age = 0.0
                 # read for the e-stop only; scripted inputs restart their clock when tracking starts
-                t_in = self.source.read()
+                t_in = self._read_input(stats)
                 estop = bool(t_in is not None and t_in.estop)
             else:
-                t_in = self.source.read()
+                t_in = self._read_input(stats)
                 if t_in is not None:
                     estop = t_in.estop
                     if t_in.enable and t_in.is_finite():
@@ -296,7 +330,7 @@ class ControlLoop:
                 age = math.inf if last_fresh is None else now - last_fresh
                 targets = last_targets
                 if targets is not None and age <= opts.hold_after_s and not estop:
-                    s0 = time.perf_counter()
+                    s0 = time.monotonic()
                     try:
                         res = self.solver.step(targets)
                         desired = rig.joint_vector(res.joints, default=self.safety.last_command)
@@ -305,7 +339,7 @@ class ControlLoop:
                     except Exception:  # a failing solver step is a rejected posture: hold, then park
                         stats["solver_errors"] += 1
                         desired = None
-                    ik_ms.append((time.perf_counter() - s0) * 1e3)
+                    ik_ms.append((time.monotonic() - s0) * 1e3)
             # ------------------------------------------------ safety
             out = self.safety.step(desired, age, estop=estop)
             if out.rejected:
@@ -321,7 +355,7 @@ class ControlLoop:
                 state = self.bus.read_state()
             except BusError as e:
                 self._stop_reason = "fault"
-                self._fault(t0, e.kind, e.message, e.actuator_id)
+                self._fault(e.kind, e.message, e.actuator_id)
                 break
             if state.ids != state_ids:
                 state_ids = state.ids
@@ -348,9 +382,15 @@ class ControlLoop:
                                   np.asarray(state.effort, float)[idx], np.asarray(state.error, float)[idx]], axis=1)
                 row[3:] = block.reshape(-1)
                 recorder.write([f"{now - loop_t0:.6f}", out.mode], row)
+            if opts.on_tick is not None:
+                try:
+                    opts.on_tick(desired, q, targets)
+                except Exception:
+                    opts.on_tick = None
+                    stats["view_errors"] = stats.get("view_errors", 0) + 1
             stats["ticks"] += 1
             # ------------------------------------------------ timing
-            done = time.perf_counter()
+            done = time.monotonic()
             tick_ms.append((done - now) * 1e3)
             next_t += period
             if done > next_t:
@@ -359,7 +399,7 @@ class ControlLoop:
             else:
                 time.sleep(next_t - done)
         stats["tracking_started_s"] = None if track_t0 is None else round(track_t0 - loop_t0, 4)
-        return time.perf_counter() - loop_t0
+        return time.monotonic() - loop_t0
 
 
 def run_loop(rig: RigConfig, bus: Bus, solver: PostureSolver, source: TargetSource,
@@ -370,4 +410,4 @@ def run_loop(rig: RigConfig, bus: Bus, solver: PostureSolver, source: TargetSour
 
 def write_summary(stats: dict[str, Any], path: Path | str) -> None:
     """Write the statistics as JSON (e.g. next to the recording)."""
-    Path(path).write_text(json.dumps(stats, indent=2, default=float) + "\n")
+    Path(path).write_text(dumps(stats) + "\n")

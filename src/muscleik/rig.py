@@ -28,6 +28,7 @@ import numpy as np
 import yaml
 
 from muscleik.drivers import ActuatorSpec, available_buses
+from muscleik.drivers.bus import bus_parameters
 
 # Independent human joints of the leg model and their ranges (rad), per side.
 _HUMAN_RANGES = {
@@ -296,6 +297,42 @@ def calibration_path_for(config_path: Path) -> Path:
     return config_path.with_name(config_path.stem + ".calibration.yaml")
 
 
+def _bus_params(c: _Checker, driver: str, given: dict) -> dict:
+    """The `bus:` parameters checked against what the driver declares (see
+    `muscleik.drivers.bus_parameters`): unknown keys, missing required ones and wrong types are
+    errors naming the key (a misspelt `baudrate:` must not silently leave the default)."""
+    schema = bus_parameters(driver)
+    if schema is None:
+        return given
+    c.unknown(given, set(schema) | {"driver"}, "bus")
+    out = {}
+    for key, spec in schema.items():
+        where = f"bus.{key}"
+        if key not in given:
+            if spec.required:
+                raise c.fail(where, f"missing ({spec.help or spec.type})")
+            continue
+        v = given[key]
+        if spec.type == "str":
+            out[key] = c.string(v, where)
+        elif spec.type == "str|int":
+            if isinstance(v, bool) or not isinstance(v, (str, int)) or v == "":
+                raise c.fail(where, f"expected a name or a number, got {v!r}")
+            out[key] = v
+        elif spec.type == "bool":
+            if not isinstance(v, bool):
+                raise c.fail(where, f"expected true or false, got {v!r}")
+            out[key] = v
+        else:
+            x = c.integer(v, where) if spec.type == "int" else c.number(v, where)
+            if spec.positive and x <= 0:
+                raise c.fail(where, f"must be > 0, got {v!r}")
+            if spec.non_negative and x < 0:
+                raise c.fail(where, f"must be >= 0, got {v!r}")
+            out[key] = x
+    return out
+
+
 def parse_rig(data: Any, file: str = "<rig>") -> RigConfig:
     """Validate a parsed rig config (dict from YAML) and build a `RigConfig`; `file` names it
     in errors."""
@@ -317,7 +354,7 @@ def parse_rig(data: Any, file: str = "<rig>") -> RigConfig:
     driver = c.string(b["driver"], "bus.driver")
     if driver not in available_buses():
         raise c.fail("bus.driver", f"unknown driver {driver!r} (known: {', '.join(available_buses())})")
-    bus = BusConfig(driver, {k: v for k, v in b.items() if k != "driver"})
+    bus = BusConfig(driver, _bus_params(c, driver, {k: v for k, v in b.items() if k != "driver"}))
 
     raw_joints = d["joints"]
     if not isinstance(raw_joints, list) or not raw_joints:

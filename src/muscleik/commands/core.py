@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-import json
+import math
 import sys
 import time
+
+from muscleik.strict_json import dumps
 
 
 def register(sub) -> None:
@@ -26,12 +28,47 @@ def register(sub) -> None:
     b.set_defaults(func=cmd_bench)
 
 
+SQUAT_HEIGHT_TOL_M = 0.01  # the squat posture must put the pelvis this close to the asked height
+
+
+def _checked_squat(model, depth: float):
+    """The squat posture for `depth` (m), refused when it is not a posture at all (pelvis not at
+    the asked height, or under the floor); returns (q, warnings about joints past the model's
+    own limits)."""
+    from muscleik.model import ModelError
+
+    if not math.isfinite(depth) or depth < 0:
+        raise ModelError(f"--depth: expected a pelvis drop >= 0 m, got {depth}")
+    q0 = model.standing_posture()
+    z0 = model.evaluate(q0, bodies=("pelvis",)).body_pos["pelvis"][2]
+    q = model.squat_posture(depth)
+    st = model.evaluate(q, bodies=("pelvis",))
+    z = st.body_pos["pelvis"][2]
+    floor = float(st.contact_pos[:, 2].min())
+    if abs((z0 - z) - depth) > SQUAT_HEIGHT_TOL_M or z <= floor:
+        raise ModelError(f"--depth {depth:g}: no squat with the feet flat puts the pelvis {depth:g} m below "
+                         f"standing (reached {z0 - z:.3f} m, pelvis {z - floor:+.3f} m above the floor); "
+                         f"try a smaller depth")
+    warnings = []
+    for name in model.joint_names:
+        c = model.index[name]
+        v = float(q[model.nq_root + c - model.n_root])
+        lo, hi = model.lower[c], model.upper[c]
+        if v < lo - 1e-9 or v > hi + 1e-9:
+            warnings.append(f"{name} = {v:.3f} rad is outside the model's range [{lo:.3f}, {hi:.3f}]")
+    return q, warnings
+
+
 def statics_summary(pose: str = "stand", loads=(), ground: str = "contact", depth: float = 0.15, model_path=None) -> dict:
     from muscleik.model import Load, Model
     from muscleik.statics import Statics
 
     model = Model(model_path, loads=[Load.parse(x) if isinstance(x, str) else x for x in loads])
-    q = model.standing_posture() if pose == "stand" else model.squat_posture(depth)
+    warnings: list[str] = []
+    if pose == "stand":
+        q = model.standing_posture()
+    else:
+        q, warnings = _checked_squat(model, depth)
     st = model.evaluate(q)
     s = Statics(model, ground)
     s.solve(st)  # first solve: setup and cold start
@@ -48,6 +85,8 @@ def statics_summary(pose: str = "stand", loads=(), ground: str = "contact", dept
         "top_muscles": res.top_muscles(model, 10),
         "solve_ms": ms,
         "pose": pose,
+        "depth_m": depth if pose == "squat" else None,
+        "warnings": warnings,
         "ground": ground,
         "loads": [f"{ld.segment}={ld.mass:g}" if ld.force is None else f"{ld.segment} force {ld.force} N"
                   for ld in model.loads],
@@ -66,8 +105,10 @@ def cmd_statics(args) -> int:
     except ModelError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    for w in out["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
     if args.json:
-        print(json.dumps(out, indent=2))
+        print(dumps(out))
         return 0 if out["feasible"] else 1
     print(f"pose {out['pose']}, ground model {out['ground']}, total mass {out['total_mass_kg']:.1f} kg"
           + (f" (loads: {', '.join(out['loads'])})" if out["loads"] else ""))
@@ -93,7 +134,7 @@ def cmd_bench(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(out, indent=2))
+        print(dumps(out))
     else:
         for k, v in out.items():
             extra = {a: b for a, b in v.items() if a not in ("median", "p99", "n")}

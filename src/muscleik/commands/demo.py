@@ -9,13 +9,14 @@ recording and plots.
 from __future__ import annotations
 
 import csv
-import json
 import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
+
+from muscleik.strict_json import dumps
 
 
 def register(sub) -> None:
@@ -146,9 +147,9 @@ def cmd_demo(args) -> int:
     stats["criterion"] = args.criterion
     stats["model"] = solver.solver.model.source
     stats["plots"] = str(_plots(record, heel, args.out))
-    (args.out / "demo_summary.json").write_text(json.dumps(stats, indent=2, default=float))
+    (args.out / "demo_summary.json").write_text(dumps(stats))
     if args.json:
-        print(json.dumps(stats, indent=2, default=float))
+        print(dumps(stats))
     else:
         print(_summary_table(stats))
         hr = stats["heel_rise_max_m"]

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
+
+from muscleik.strict_json import dumps
 
 
 def register(sub) -> None:
@@ -71,9 +72,9 @@ def cmd_experiment(args) -> int:
            + (f"_{Path(args.model).stem}" if args.model else ""))
     out_dir = args.out / tag
     out["outputs"] = ex.write_outputs(runs, out_dir)
-    (out_dir / "summary.json").write_text(json.dumps(out, indent=2))
+    (out_dir / "summary.json").write_text(dumps(out))
     if args.json:
-        print(json.dumps(out, indent=2))
+        print(dumps(out))
     else:
         _print(out)
     return 0
@@ -121,6 +122,6 @@ def _matrix(args) -> int:
                                   model=args.model)
     args.out.mkdir(parents=True, exist_ok=True)
     name = "squat_matrix" + (f"_{Path(args.model).stem}" if args.model else "")
-    (args.out / f"{name}.json").write_text(json.dumps(rows, indent=2))
-    print(json.dumps(rows, indent=2) if args.json else table)
+    (args.out / f"{name}.json").write_text(dumps(rows))
+    print(dumps(rows) if args.json else table)
     return 0

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-import json
+import math
+import socket
 import sys
 from pathlib import Path
+
+from muscleik.strict_json import dumps
 
 # The `mocap:CLIP` input of `muscleik run`: registered here because every command module is
 # imported when the parser is built (muscleik.inputs has no hook for optional sources).
@@ -35,9 +38,43 @@ def _options(args):
                            plot=not args.no_plot, model=args.model)
 
 
+def _scheduler_reachable(address: str, timeout_s: float = 3.0) -> str | None:
+    """None when a TCP connection to the Dask scheduler opens, else why not (checked before any
+    work: the client's own connect timeout is 30 s and ends in a traceback)."""
+    rest = address.split("://", 1)[-1]
+    host, _, port = rest.rpartition(":")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout_s):
+            return None
+    except ValueError:
+        return f"expected tcp://HOST:PORT, got {address!r}"
+    except OSError as e:
+        return f"cannot reach the Dask scheduler at {address}: {e.strerror or e}"
+
+
+def _check_args(args) -> str | None:
+    """The first thing wrong with the arguments, checked before any work is done."""
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        return f"-o {args.out}: exists and is not a folder (give a folder for the outputs)"
+    if args.scale is not None and not (math.isfinite(args.scale) and args.scale > 0):
+        return f"--scale: expected the clip's length unit in metres (> 0), got {args.scale}"
+    if args.workers < 1:
+        return f"--workers: expected at least 1, got {args.workers}"
+    if not Path(args.clip).exists():
+        return f"{args.clip}: no such file or folder"
+    if args.scheduler:
+        return _scheduler_reachable(args.scheduler)
+    return None
+
+
 def cmd_retarget(args) -> int:
     from muscleik.retarget.readers import MocapError
 
+    problem = _check_args(args)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     src = Path(args.clip)
     opts = _options(args)
     if src.is_dir():
@@ -48,9 +85,13 @@ def cmd_retarget(args) -> int:
                 state = "ok" if r["ok"] else f"FAILED: {r['error']}"
                 print(f"{Path(r['clip']).name}: {state}", file=sys.stderr)
 
-        report = run_batch(src, args.out, opts, workers=args.workers, scheduler=args.scheduler, progress=show)
+        try:
+            report = run_batch(src, args.out, opts, workers=args.workers, scheduler=args.scheduler, progress=show)
+        except (OSError, RuntimeError, TimeoutError) as e:  # scheduler gone, output not writable
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         if args.json:
-            print(json.dumps(report, indent=2, default=str))
+            print(dumps(report))
         else:
             print(f"{len(report['done'])} retargeted, {len(report['skipped'])} already done, "
                   f"{len(report['failed'])} failed")
@@ -69,7 +110,7 @@ def cmd_retarget(args) -> int:
     summary = write_outputs(result, outdir, plot=opts.plot)
     summary["outputs"] = str(outdir)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(dumps(summary))
     else:
         print(f"{summary['frames']} frames in {summary['solve_s']:.2f} s ({summary['frames_per_s']:.1f} frames/s, "
               f"{summary['criterion']})")

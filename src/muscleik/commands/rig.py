@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
 import signal
 import sys
@@ -15,9 +14,11 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from muscleik.strict_json import dumps
 from muscleik.rig import ConfigError, RigConfig, calibration_document, calibration_path_for, load_rig, write_calibration
 
 EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
+CRITERIA = ("muscle", "min_norm", "weighted")  # the IK's loop criteria
 
 
 def make_solver(criterion: str, rate_hz: float, model: str | None = None):
@@ -37,22 +38,29 @@ def make_solver(criterion: str, rate_hz: float, model: str | None = None):
 
 
 @contextlib.contextmanager
-def open_bus(rig: RigConfig, sim: bool, faults: list[str] = ()) -> Iterator:
-    """The rig's bus (unopened), or with `sim` its simulated twin's bus, with `faults`
-    (`KIND:id=N[:at=S]` strings) injected into the twin."""
+def open_bus_and_twin(rig: RigConfig, sim: bool, faults: list[str] = ()) -> Iterator:
+    """(bus, twin): the rig's bus (unopened) and None, or with `sim` its simulated twin's bus
+    and the twin, with `faults` (`KIND:id=N[:at=S]` strings) injected into the twin."""
     from muscleik.drivers import create_bus
 
     specs = rig.actuator_specs()
     if not sim:
         if faults:
             raise ValueError("--sim-fault needs --sim")
-        yield create_bus(rig.bus.driver, specs, **rig.bus.params)
+        yield create_bus(rig.bus.driver, specs, **rig.bus.params), None
         return
     from muscleik.sim import FaultSpec, start_twin
 
     parsed = [FaultSpec.parse(f) for f in faults]
     with start_twin(rig.bus.driver, specs, parsed) as twin:
-        yield create_bus(rig.bus.driver, specs, **{**rig.bus.params, **twin.bus_params})
+        yield create_bus(rig.bus.driver, specs, **{**rig.bus.params, **twin.bus_params}), twin
+
+
+@contextlib.contextmanager
+def open_bus(rig: RigConfig, sim: bool, faults: list[str] = ()) -> Iterator:
+    """The rig's bus (unopened), or with `sim` its simulated twin's bus (see `open_bus_and_twin`)."""
+    with open_bus_and_twin(rig, sim, faults) as (bus, _):
+        yield bus
 
 
 # --------------------------------------------------------------------------- run
@@ -76,9 +84,17 @@ def _summary_table(stats: dict) -> str:
         f"stopped by            {stats['stop_reason']}",
         f"torque off at exit    {_torque_text(stats)}",
     ]
+    inp = stats.get("input_stats")
+    if inp:
+        lines.append("input                 " + ", ".join(f"{k} {v}" for k, v in inp.items() if k != "last_bad_reasons"))
+        for r in inp.get("last_bad_reasons", []):
+            lines.append(f"  bad message: {r}")
+    if stats.get("input_errors"):
+        lines.append(f"input errors          {stats['input_errors']} reads raised (treated as no input)")
     for f in stats["faults"]:
         who = f"actuator {f['actuator_id']}" if f["actuator_id"] is not None else "bus"
-        lines.append(f"FAULT at {f['time_s']:.3f} s  {who}  {f['kind']}: {f['message']}")
+        when = "before the first tick" if f["time_s"] is None else f"at {f['time_s']:.3f} s (tick {f['tick']})"
+        lines.append(f"FAULT {when}  {who}  {f['kind']}: {f['message']}")
     if stats.get("record"):
         lines.append(f"record                {stats['record']}")
     return "\n".join(lines)
@@ -96,22 +112,35 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.sim_fault and not args.sim:
         print("error: --sim-fault needs --sim", file=sys.stderr)
         return EXIT_USAGE
+    for name in ("rate", "duration", "speed", "hold_after", "park_after"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            print(f"error: --{name.replace('_', '-')} must be a finite number > 0, got {v}", file=sys.stderr)
+            return EXIT_USAGE
+    if args.hold_after > args.park_after:
+        print("error: --hold-after must not exceed --park-after", file=sys.stderr)
+        return EXIT_USAGE
     rate = args.rate or rig.rate_hz
     try:
         solver = make_solver(args.criterion, rate, args.model)
-    except RuntimeError as e:
+    except (RuntimeError, ValueError) as e:
         print(f"error: muscleik run: {e}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        source = open_input(args.input, **({"speed": args.speed} if args.speed else {}))
+        source = open_input(args.input, **({"speed": args.speed} if args.speed is not None else {}))
     except (ValueError, ConfigError, RuntimeError, OSError) as e:
         print(f"error: --input {args.input}: {e}", file=sys.stderr)
         return EXIT_USAGE
+    address = getattr(source, "address", None)
+    if address:  # udp:0 picks a free port: the sender must be told which
+        print(f"input: listening for UDP targets on {address[0]}:{address[1]}", file=sys.stderr, flush=True)
     options = LoopOptions(rate_hz=rate, duration_s=args.duration, record=args.record,
                           allow_torque_on=args.allow_torque_on, hold_after_s=args.hold_after,
                           park_after_s=args.park_after)
     try:
-        with open_bus(rig, args.sim, args.sim_fault) as bus:
+        with open_bus_and_twin(rig, args.sim, args.sim_fault) as (bus, twin):
+            if twin is not None:
+                options.on_origin = twin.set_origin  # injected faults' at= on the loop's clock
             stats = ControlLoop(rig, bus, solver, source, options).run()
     except ValueError as e:  # bad fault spec, unknown model, ...
         source.close()
@@ -124,7 +153,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.record:
         write_summary(stats, Path(args.record).with_suffix(".summary.json"))
     if args.json:
-        print(json.dumps(stats, indent=2, default=float))
+        print(dumps(stats))
     else:
         print(_summary_table(stats))
     return EXIT_FAULT if stats["faults"] or not stats["torque_off_at_exit"] else EXIT_OK
@@ -207,7 +236,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     doc = calibration_document(rig, zeros, ranges)
     write_calibration(out, doc)
     if args.json:
-        print(json.dumps({"calibration": str(out), **doc}, indent=2))
+        print(dumps({"calibration": str(out), **doc}))
     else:
         print(f"\nwrote {out}")
         for j in rig.joints:
@@ -224,14 +253,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("config", help="rig config: a path or a shipped name (dynamixel_leg, can_leg)")
     p.add_argument("--sim", action="store_true", help="use the bus's simulated twin (same wire protocol)")
     p.add_argument("--input", required=True,
-                   help="trajectory:NAME|PATH, gamepad[:/dev/input/eventN], udp[:PORT]")
+                   help="trajectory:NAME|PATH, mocap:CLIP[?speed=S], gamepad[:/dev/input/eventN|:MAPPING.yaml], "
+                        "spacemouse, udp[:PORT] (udp:0 picks a free port and prints it)")
     p.add_argument("--duration", type=float, help="seconds to run (default: until the input finishes)")
     p.add_argument("--speed", type=float, default=None, help="playback speed of trajectory/mocap inputs (1 = real time)")
     p.add_argument("--rate", type=float, help="loop rate in Hz (default: the rig's)")
     p.add_argument("--record", help="CSV file: every tick's targets, posture, commands and measured state")
     p.add_argument("--sim-fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault into the twin, e.g. no-reply:id=3:at=2.0 (repeatable)")
-    p.add_argument("--criterion", default="muscle", help="IK criterion: muscle, min_norm, weighted")
+    p.add_argument("--criterion", default="muscle", choices=CRITERIA, help="IK criterion")
     p.add_argument("--model", default=None, metavar="NAME|PATH",
                    help="musculoskeletal model: myolegs (default), myolegs_abdomen, or a MuJoCo XML path")
     p.add_argument("--allow-torque-on", action="store_true", help="take over a rig whose torque is already on")
