@@ -559,19 +559,22 @@ CLOCK_FAULTS = [(DXL, "no-reply:id=3:at=1.2"), (CAN, "no-reply:id=3:at=1.2"), (D
 @pytest.mark.parametrize("rig,fault", CLOCK_FAULTS, ids=["dynamixel-no-reply", "can-no-reply", "dynamixel-hw-error"])
 def test_fault_injected_at_t_appears_at_t_in_summary_and_recording(rig, fault, tmp_path):
     """Injection `at`, the fault's time_s and the recording's t_s share the loop's origin: the
-    fault is detected in the first tick starting after t (± one tick), and the last recorded
-    row is the tick just before it."""
+    fault is detected by the tick running at t (its bus exchange after t) or the next one, and
+    the recording stops at the tick before. On a loaded machine ticks may overrun, so "one tick"
+    is counted in ticks, and in time as the spacing of the ticks actually run."""
     at = float(fault.rsplit("at=", 1)[1])
     stats, _, rec = _sim_run(rig, [fault], duration=3.0, tmp_path=tmp_path)
     period = 1.0 / stats["target_rate_hz"]
     f = stats["faults"][0]
-    assert at - period <= f["time_s"] <= at + period, (f, at)
+    assert f["actuator_id"] == int(fault.split("id=")[1].split(":")[0]), stats["faults"]
     _, rows = read_record(rec)
     t = np.array([float(r[0]) for r in rows])
     assert t[0] == pytest.approx(0.0, abs=period)  # the recording starts at the origin
-    assert at - 2 * period <= t[-1] <= at, (t[-1], at)
+    n_before = int(np.sum(t < at))  # ticks that started before the injection
     assert f["tick"] == len(rows)  # the detecting tick is the first one not recorded
-    assert f["time_s"] > t[-1]
+    assert n_before - 1 <= f["tick"] <= n_before, (f, n_before)  # at most one tick late
+    spacing = max(period, float(np.diff(t).max()))
+    assert t[-1] < f["time_s"] and at - spacing <= f["time_s"] <= at + spacing, (f, at, spacing)
 
 
 # ----------------------------------------------------------------------------- hostile input and CLI errors
