@@ -303,3 +303,38 @@ def test_abdomen_force_sensitivity_matches_central_differences(abdomen):
         checked.append(abdomen.coord_names[c])
     assert {"flex_extension", "lat_bending", "axial_rotation"} <= set(checked)
     assert len(checked) >= 18
+
+
+def test_squat_on_the_abdomen_model_reports_the_trunk_from_the_cli(tmp_path, capsys):
+    import json
+
+    from muscleik.cli import main
+
+    assert main(["experiment", "squat", "--model", "myolegs_abdomen", "--depth", "0.03", "--load", "chest=40",
+                 "--no-compare", "--json", "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["model"] == "myolegs_abdomen" and out["load_kg"] == 40.0
+    assert out["toe_drift_m"] <= 0.002 and out["com_in_polygon_all_frames"] and out["max_bound_violation"] <= 0.01
+    # trunk_flexion_deg is measured on the bodies; with one flexion hinge it must equal that joint's
+    # angle (its sign: + extension) read from the run's CSV at the deepest frame.
+    import csv
+
+    rows = list(csv.DictReader(open(next(tmp_path.rglob("squat_muscle.csv")))))
+    assert out["trunk_flexion_deg"] == pytest.approx(-np.degrees(float(rows[-1]["flex_extension_rad"])), abs=0.5)
+    assert main(["experiment", "squat", "--model", "no_such_model", "--json", "--out", str(tmp_path)]) == 2
+    assert "built-in models are myolegs, myolegs_abdomen" in capsys.readouterr().err
+
+
+def test_paper_results_need_the_acceptance_too():
+    from muscleik.load_comparison import paper_results
+
+    ok = {"toe_drift_m": 0.0, "com_in_polygon_all_frames": True, "max_bound_violation": 0.0, "pelvis_error_m": 0.0,
+          "statics_infeasible_frames": 0}
+    up = {**ok, "heel_rise_m": {"left": 0.03, "right": 0.025}, "com_ap_m": 0.10}
+    down = {**ok, "heel_rise_m": {"left": 0.001, "right": 0.004}, "com_ap_m": 0.085}
+    p = paper_results(up, down)
+    assert p["heels_rise_unloaded"] and p["load_keeps_heels_down"]
+    assert p["com_toward_heels_m"] == pytest.approx(0.015)
+    assert not paper_results(up, {**down, "com_ap_m": 0.095})["load_keeps_heels_down"]  # COM only 0.5 cm
+    assert not paper_results(up, {**down, "pelvis_error_m": 0.05})["load_keeps_heels_down"]  # a stalled squat
+    assert not paper_results({**up, "com_in_polygon_all_frames": False}, down)["heels_rise_unloaded"]

@@ -129,9 +129,12 @@ def summary(run: Run) -> dict:
         "ankle_limit_deg": math.degrees(m.upper[m.index["ankle_angle_r"]]) if np.isfinite(m.upper[m.index["ankle_angle_r"]]) else None,
         "ankle_end_deg": math.degrees(last.q[ia]),
         "com_ap_m": float(last.com[0] - last.heel_line_x),
-        # The trunk at the deepest frame: flexion relative to the pelvis (+ forward; 0 for a rigid
-        # torso) and its forward lean from the vertical in the world (includes the pelvis tilt).
+        # The trunk at the deepest frame, relative to the pelvis (0 for a rigid torso): flexion
+        # (+ forward), bending (+ toward the left), rotation (+ chest turned left); and its forward
+        # lean in the world (includes the pelvis tilt; 0 = the model's reference upright posture).
         "trunk_flexion_deg": math.degrees(trunk["flexion"]),
+        "trunk_bending_deg": math.degrees(trunk["bending"]),
+        "trunk_rotation_deg": math.degrees(trunk["rotation"]),
         "trunk_lean_deg": math.degrees(trunk["lean"]),
         "toe_drift_m": max(f.toe_drift for f in run.frames),
         "pelvis_error_m": max(f.pelvis_error for f in run.frames),

@@ -10,7 +10,9 @@ from muscleik.strict_json import dumps
 
 def register(sub) -> None:
     p = sub.add_parser("experiment", help="the paper's Section 5 experiments (squat, loaded squat, pelvis forward)")
-    p.add_argument("name", choices=("squat", "pelvis-forward", "squat-matrix"))
+    p.add_argument("name", choices=("squat", "pelvis-forward", "squat-matrix", "squat-loads"),
+                   help="squat-loads: the squat at 0 and 40 kg (--load SEGMENT=KG sets the load) side by side, "
+                        "and whether the paper's two results hold")
     p.add_argument("--load", default=None, metavar="SEGMENT=KG", help="added mass, e.g. chest=40")
     p.add_argument("--depth", type=float, default=None, help="pelvis travel, m (default 0.28 squat, 0.10 forward)")
     p.add_argument("--step", type=float, default=0.01, help="pelvis travel per frame, m")
@@ -48,6 +50,8 @@ def cmd_experiment(args) -> int:
 
     if args.name == "squat-matrix":
         return _matrix(args)
+    if args.name == "squat-loads":
+        return _loads(args)
     try:
         load = Load.parse(args.load) if args.load else None
         cfg = IKConfig(criterion=args.criterion, ground=args.ground, weight=args.weight, pelvis=args.pelvis,
@@ -124,4 +128,42 @@ def _matrix(args) -> int:
     name = "squat_matrix" + (f"_{Path(args.model).stem}" if args.model else "")
     (args.out / f"{name}.json").write_text(dumps(rows))
     print(dumps(rows) if args.json else table)
+    return 0
+
+
+def _loads(args) -> int:
+    from muscleik.ik import IKConfig
+    from muscleik.load_comparison import compare_loads, render_loads
+    from muscleik.model import Load, ModelError
+
+    try:
+        load = Load.parse(args.load) if args.load else Load("chest", 40.0)
+        cfg = IKConfig(criterion=args.criterion, ground=args.ground, weight=args.weight, pelvis=args.pelvis,
+                       pelvis_orientation=args.pelvis_orientation, joint_limits=args.joint_limits == "on",
+                       lower_rows=args.lower_rows, heel_pad=args.heel_pad, heel_spring=args.heel_spring,
+                       contact_complementarity=args.complementarity == "on")
+        out, runs = compare_loads(args.model, (0.0, load.mass), load.segment, args.depth or 0.28, args.step, cfg,
+                                  compare=not args.no_compare, progress=_progress)
+    except (ModelError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out_dir = args.out / f"squat_loads_{args.criterion}_{Path(out['model']).stem}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pic = out_dir / "squat_loads_postures.png"
+    err = render_loads(runs, pic)
+    out["outputs"] = {"postures": str(pic)} if err is None else {"render_error": err}
+    (out_dir / "summary.json").write_text(json.dumps(out, indent=2))
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    for crit, e in out["criteria"].items():
+        for lab, s in e["runs"].items():
+            print(f"{out['model']} {crit} {lab}: heel rise {1000 * max(s['heel_rise_m'].values()):.1f} mm, "
+                  f"COM {100 * s['com_ap_m']:.1f} cm from the heel line, trunk flexion {s['trunk_flexion_deg']:+.1f} deg")
+        if "paper" in e:
+            p = e["paper"]
+            print(f"  (1) heels rise unloaded: {'yes' if p['heels_rise_unloaded'] else 'no'}; (2) the load keeps them "
+                  f"down and moves the COM {100 * p['com_toward_heels_m']:.1f} cm toward the heels: "
+                  f"{'yes' if p['load_keeps_heels_down'] else 'no'}")
+    print(f"  outputs: {', '.join(out['outputs'].values())}")
     return 0
