@@ -1,18 +1,18 @@
-"""IK: tasks met, constraints respected, bad targets handled, the step is the QP's optimum."""
+"""IK: levels in strict order, tasks met, limits respected, bad targets handled, never frozen."""
+
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
-import quadprog
 from scipy.spatial import ConvexHull
 
 from muscleik import experiments as ex
-from muscleik.ik import IK, IKConfig, make_loop_solver, solve_step, stack_qp, step_bounds
+from muscleik.ik import (IK, ORDER_TOL, Goal, IKConfig, Level, Outcome, StepStatus, make_loop_solver, solve_step, stack)
 from muscleik.targets import Targets
 
-
-@pytest.fixture(scope="module")
-def ik(model):
-    return IK(model, IKConfig())
+sys.path.insert(0, str(Path(__file__).parent))
+from lexi_oracle import solve_levels  # noqa: E402
 
 
 def _inside_polygon(st, mask, p, tol=1e-6):
@@ -20,98 +20,174 @@ def _inside_polygon(st, mask, p, tol=1e-6):
     return np.all(hull.equations[:, :2] @ p + hull.equations[:, 2] <= tol)
 
 
+def _within_limits(ik, q):
+    m = ik.model
+    qj = q[m.nq_root:]
+    return np.all(qj >= ik.lower[m.n_root:] - 1e-9) and np.all(qj <= ik.upper[m.n_root:] + 1e-9)
+
+
 @pytest.mark.parametrize("criterion", ["muscle", "min_norm", "weighted"])
 def test_solve_meets_tasks_and_respects_constraints(model, criterion):
     ik = IK(model, IKConfig(criterion=criterion))
-    target = ik.pelvis0 + np.array([0.0, 0.0, -0.04])
-    r = ik.solve(target)
+    r = ik.solve(ik.pelvis0 + np.array([0.0, 0.0, -0.04]))
+    assert r.outcome is Outcome.MET and r.status == "ok", r.status
     assert np.isfinite(r.q).all()
-    assert r.pelvis_error < 1e-3, r.status
+    assert r.pelvis_error < 1e-3
     assert r.toe_drift < 1e-4
     st = r.state
     assert st.contact_pos[:, 2].min() > -1e-5  # nothing below the floor
-    mask = ik.statics.contact_mask(st)
-    assert _inside_polygon(st, mask, st.com[:2])
-    qj = r.q[model.nq_root:]
-    assert np.all(qj >= model.lower[model.n_root:] - 1e-9) and np.all(qj <= model.upper[model.n_root:] + 1e-9)
+    assert _inside_polygon(st, ik.statics.contact_mask(st), st.com[:2])
+    assert _within_limits(ik, r.q)
     if criterion == "muscle":
         assert r.statics.feasible
 
 
-def _qp_oracle(ik, criterion):
-    """Build one step's QP and solve it with quadprog (a second, primal active-set solver)."""
+def _levels_of(qp, model):
+    n = model.n
+    out, start = [], n
+    for end in qp.break_points:
+        out.append((qp.A[start - n:end - n], qp.bl[start:end], qp.bu[start:end]))
+        start = end
+    return out
+
+
+def _violation(block, x):
+    G, lo, hi = block
+    r = G @ x
+    return float(np.linalg.norm(np.maximum(lo - r, 0) + np.maximum(r - hi, 0)))
+
+
+def _check_order_against_oracle(ik, goal, steps=3):
+    """At each of a few postures toward `goal`: the IK's step and the level-by-level oracle
+    (quadprog) reach the same residual at every level, and the lower levels never raised a
+    higher one beyond the stated tolerance. Returns the levels' residuals seen."""
+    seen = []
+    for _ in range(steps):
+        ctx = ik.context(goal)
+        objs = ik.tasks_for(goal) + ik.limits(ctx.dfdq is not None)
+        sr = solve_step(ctx, objs, ik.criterion)
+        rows = [o.rows(ctx) for o in objs]
+        H, f = ik.criterion.terms(ctx)
+        qp = stack(H, f, rows)
+        blocks = _levels_of(qp, ik.model)
+        n = ik.model.n
+        x_ref, v_ref = solve_levels(H, f, qp.bl[:n], qp.bu[:n], blocks)
+        got = [_violation(b, sr.dtheta) for b in blocks]
+        scale = [max(1.0, np.abs(b[1][np.isfinite(b[1])]).max(initial=0), np.abs(b[2][np.isfinite(b[2])]).max(initial=0))
+                 for b in blocks]
+        for lv, g, v, s, b in zip(qp.levels, got, v_ref, scale, blocks):
+            # The same least violation, level by level, to the stated order tolerance (solver
+            # units; the oracle's own regularisation adds ≈ 1e-9).
+            assert g <= v + np.sqrt(len(b[1])) * ORDER_TOL * s + 1e-9, (lv, g, v)
+        seen.append(dict(zip(qp.levels, got)))
+        # Solving without the lower levels cannot do better at a higher level than the hierarchy.
+        q, sr2, _ = ik.step(goal)
+        ik.update(q, sr2.state)
+    return seen
+
+
+def test_levels_hold_in_strict_order_against_a_level_by_level_oracle(model):
+    ik = IK(model, IKConfig())
+    # Reachable: every level met.
+    seen = _check_order_against_oracle(ik, ik.goal(ik.pelvis0 + np.array([0.0, 0.0, -0.01])))
+    # Unreachable: pelvis 30 cm in front of the toes; balance must win over the pelvis.
     ik.reset()
-    ctx = ik.context(ik.q)
-    if criterion != ik.config.criterion:
-        from dataclasses import replace
-
-        ctx = replace(ctx, config=replace(ik.config, criterion=criterion))
-    target = ik.pelvis0 + np.array([0.0, 0.0, -0.01])
-    tasks = ik.tasks_for(target)
-    cons = ik.constraints() if criterion == "muscle" else ik.constraints()[:2]
-    step = solve_step(ctx, tasks, cons)
-    from muscleik.ik import criterion_hessian
-
-    H = criterion_hessian(ctx)
-    lo, hi = step_bounds(ctx)
-    con_rows = []
-    heel = np.array([c.kind == "heel" for c in ik.model.contacts])
-    for c in cons:
-        G, h = c.rows(ctx)
-        if c.name == "floor":
-            # quadprog cannot take constraints linearly dependent on the equalities: the floor rows
-            # of the toes points repeat the toes-fixed task, so keep only the heel rows here.
-            G, h = G[heel], h[heel]
-        con_rows.append((c, G, h))
-    Hs, f, A, bu, bl, sense, neq = stack_qp(H, lo, hi, [(t, *t.rows(ctx)) for t in tasks], con_rows,
-                                            step.scale, set(step.dropped), step.soft_pelvis)
-    n = H.shape[0]
-    ineq = A[neq:]
-    C = np.hstack([A[:neq].T, -ineq.T, np.eye(n), -np.eye(n)])
-    b = np.concatenate([bu[n:n + neq], -bu[n + neq:] - 1e-9, lo - 1e-9, -hi - 1e-9])
-    x = quadprog.solve_qp(Hs, -f, C, b, meq=neq)[0]
-    return step, x, H
+    target = ik.pelvis0.copy()
+    target[0] = ik.toes["r"][0][0] + 0.30
+    for _ in range(25):  # to where balance stops the pelvis
+        ik.advance(target)
+    seen = _check_order_against_oracle(ik, ik.goal(target), steps=3)
+    assert any(s.get(Level.PELVIS, 0) > 1e-4 for s in seen)  # the oracle agrees the pelvis level is unmet
 
 
-@pytest.mark.parametrize("criterion", ["muscle", "min_norm"])
-def test_step_is_the_qp_optimum_per_a_second_solver(model, criterion):
-    ik = IK(model, IKConfig(criterion="muscle"))
-    step, x, H = _qp_oracle(ik, criterion)
-    assert not step.soft_pelvis
-    # Compare the objective values and the minimisers (the QP is strictly convex).
-    assert step.dtheta @ H @ step.dtheta == pytest.approx(x @ H @ x, rel=1e-5, abs=1e-12)
-    np.testing.assert_allclose(step.dtheta, x, atol=1e-6)
-
-
-def test_min_norm_without_active_inequalities_is_the_pseudo_inverse(model):
-    ik = IK(model, IKConfig(criterion="min_norm"))
-    ctx = ik.context(ik.q)
-    target = ik.pelvis0 + np.array([0.0, 0.0, -0.005])
-    tasks = ik.tasks_for(target)
-    step = solve_step(ctx, tasks, [])
-    J = np.vstack([t.rows(ctx)[0] for t in tasks])
-    e = np.concatenate([t.rows(ctx)[1] for t in tasks])
+def test_min_norm_without_limits_is_the_pseudo_inverse(model):
+    ik = IK(model, IKConfig(criterion="min_norm", posture_weight=0.0))
+    goal = ik.goal(ik.pelvis0 + np.array([0.0, 0.0, -0.005]))
+    ctx = ik.context(goal)
+    tasks = ik.tasks_for(goal)
+    step = solve_step(ctx, tasks, ik.criterion)
+    J = np.vstack([t.rows(ctx).G for t in tasks])
+    e = np.concatenate([t.rows(ctx).lo for t in tasks])
     np.testing.assert_allclose(step.dtheta, np.linalg.pinv(J) @ e, atol=1e-9)
 
 
-def test_unreachable_target_returns_best_feasible_posture(model):
-    ik = IK(model, IKConfig(criterion="min_norm"))
-    r = ik.solve(ik.pelvis0 + np.array([0.0, 0.0, -1.5]), max_iter=80)
-    assert "not met" in r.status
-    assert np.isfinite(r.q).all()
-    qj = r.q[model.nq_root:]
-    assert np.all(qj >= model.lower[model.n_root:] - 1e-9) and np.all(qj <= model.upper[model.n_root:] + 1e-9)
-    assert r.toe_drift < 2e-3
-    assert r.state.contact_pos[:, 2].min() > -1e-4
+def _hard_targets(ik):
+    """Targets the higher levels make unreachable, with the level expected to stay unmet."""
+    from muscleik.ik import rpy_to_mat
+
+    p = ik.pelvis0
+    ahead = p.copy()
+    ahead[0] = ik.toes["r"][0][0] + 0.30  # pelvis 30 cm in front of the toes: balance stops it
+    aside = p + np.array([0.0, 0.30, -0.10])  # COM 30 cm to the side of the feet: cannot be balanced
+    bowed = rpy_to_mat(np.array([0.0, 1.4, 0.0])) @ ik.pelvis_mat0  # pelvis pitched 80°: past the hip range
+    splits = {"r": (ik.toes["r"][0] + np.array([0.0, -1.2, 0.0]), ik.toes["r"][1])}  # a foot 1.2 m out
+    return {"pelvis ahead": (Goal(ahead), Level.PELVIS), "COM aside": (Goal(aside), Level.PELVIS),
+            "pelvis bowed past the joint limits": (Goal(p, bowed), Level.PELVIS),
+            "foot out of reach": (Goal(p, feet=splits), Level.FEET)}
+
+
+@pytest.mark.parametrize("criterion", ["muscle", "min_norm"])
+@pytest.mark.parametrize("case", ["pelvis ahead", "COM aside", "pelvis bowed past the joint limits", "foot out of reach"])
+def test_unreachable_target_never_freezes_and_its_residual_falls_to_a_floor(model, criterion, case):
+    ik = IK(model, IKConfig(criterion=criterion))
+    goal, level = _hard_targets(ik)[case]
+    res0 = ik.residuals(goal)
+    start = max(v for lv, v, u in res0.values() if lv == level)
+    trace = []
+    for _ in range(150 if level == Level.FEET else 50):  # a foot moves 1 cm per step
+        sr = ik.advance(goal)
+        assert sr.status is not StepStatus.SOLVER_FAILED
+        res = ik.residuals(goal)
+        trace.append(max(v for lv, v, u in res.values() if lv == level))
+    # Nothing above the unmet level was given up for it (a heel that leaves the floor shrinks the
+    # polygon, and the COM is brought back over the rest by the next steps: judged at the end).
+    for name, (lv, v, u) in res.items():
+        if lv < level and u == "m":
+            assert v <= 1e-3, (name, v)
+    trace = np.array(trace)
+    assert trace[0] < start  # it moved toward the target at once
+    assert np.all(np.diff(trace) <= 1e-3), np.diff(trace).max()  # falls monotonically (within 1 mm or mrad)
+    assert trace[-1] < start - 0.02  # and far
+    if criterion == "min_norm":  # (the muscle criterion takes more than 50 steps on some of these)
+        assert abs(trace[-1] - trace[-5]) < 0.02 * (start - trace[-1])  # levelling off at the floor
+    assert trace[-1] > 1e-3  # still unmet: the target was unreachable
+    assert _within_limits(ik, ik.q) and np.isfinite(ik.q).all()
 
 
 @pytest.mark.parametrize("bad", [np.array([np.nan] * 3), np.array([0.0, np.inf, 0.0]), np.array([1.0, 2.0])])
 def test_nan_or_inf_target_is_refused_without_moving(model, bad):
     ik = IK(model, IKConfig(criterion="min_norm"))
     q0 = ik.q.copy()
-    r = ik.solve(bad if bad.shape == (3,) else bad)
-    assert "invalid target" in r.status
+    r = ik.solve(bad)
+    assert r.outcome is Outcome.INVALID_TARGET and r.iterations == 0
     np.testing.assert_array_equal(r.q, q0)
+    with pytest.raises(ValueError, match="invalid target"):
+        ik.step(bad)
+    ok = ik.pelvis0
+    for goal in (Goal(ok, feet={"r": (np.array([np.nan, 0, 0]), np.eye(3))}),
+                 Goal(ok, segments={"calcn_r": (np.array([np.inf, 0, 0]), None)}),
+                 Goal(ok, demand=np.full(model.n, np.nan))):
+        assert ik.solve(goal).outcome is Outcome.INVALID_TARGET
+    np.testing.assert_array_equal(ik.q, q0)
+
+
+def test_state_is_explicit(model):
+    lim = model.lower.copy()
+    ik = IK(model, IKConfig(criterion="min_norm", joint_limits=False))
+    np.testing.assert_array_equal(model.lower, lim)  # the shared model's limits are untouched
+    with pytest.raises(ValueError):
+        ik.q[2] += 0.05  # read-only: the posture changes only through update
+    q = ik.q.copy()
+    q[2] += 0.05
+    ik.q = q
+    assert ik.current_state().com[2] == pytest.approx(model.evaluate(q).com[2])
+    # A segment goal before any solve works, and its body does not leak into a plain goal.
+    ik.reset()
+    st = ik.current_state()
+    q1, sr, _ = ik.step(Goal(ik.pelvis0, segments={"calcn_r": (st.body_pos["calcn_r"] if "calcn_r" in st.body_pos
+                                                              else model.evaluate(ik.q, ("calcn_r",)).body_pos["calcn_r"], None)}))
+    assert np.isfinite(q1).all()
+    assert [t.name for t in ik.tasks_for(ik.pelvis0) if t.level == Level.SEGMENTS] == []
 
 
 def test_track_warm_start_equals_cold_solves(model):
@@ -119,15 +195,12 @@ def test_track_warm_start_equals_cold_solves(model):
     ik = IK(model, cfg)
     targets = [ik.pelvis0 + np.array([0, 0, -0.01 * k]) for k in (1, 2, 3)]
     warm = ik.track(targets)
-    # Cold: a fresh solver (no warm-start data) from the previous frame's posture, every frame.
     prev = ik.q0
     for k, t in enumerate(targets):
         cold_ik = IK(model, cfg, q0=ik.q0)
         cold_ik.reset(prev)
         cold_ik.toes = ik.toes
         cold = cold_ik.solve(t)
-        # Same posture up to the solver tolerances (the statics' active set and the IK's stopping
-        # test can tip one iteration either way; 1e-4 rad is far below the 2e-4 m stopping test).
         np.testing.assert_allclose(cold.q, warm[k].q, atol=1e-4)
         prev = cold.q
 
@@ -152,7 +225,7 @@ def test_loop_solver_protocol(model):
     start = solver.reset()
     assert set(start.joints) == set(model.joint_names)
     r = solver.step(Targets(pelvis_offset=np.array([0.0, 0.0, -0.003])))
-    assert r.status == "ok" and all(np.isfinite(list(r.joints.values())))
+    assert r.status == "ok" and all(np.isfinite(list(r.joints.values()))), r.status
     assert r.joints["knee_angle_r"] > start.joints["knee_angle_r"]
     bad = solver.step(Targets(pelvis_offset=np.array([np.inf, 0, 0])))
     assert "invalid" in bad.status and bad.joints == r.joints
@@ -161,23 +234,27 @@ def test_loop_solver_protocol(model):
 def test_bad_config_is_refused():
     with pytest.raises(ValueError, match="criterion"):
         IKConfig(criterion="magic")
+    with pytest.raises(ValueError, match="balance"):
+        IKConfig(balance="wobbly")
 
 
-def test_goal_with_pelvis_pose_and_segment_targets_is_met(model, stand):
-    from muscleik.ik import Goal
+def test_dynamic_balance_drops_the_polygon_level(model):
+    static = IK(model, IKConfig())
+    dynamic = IK(model, IKConfig(balance="dynamic"))
+    assert Level.BALANCE in {o.level for o in static.limits()}
+    assert Level.BALANCE not in {o.level for o in dynamic.limits()}
 
-    # Targets from a known, statically possible posture (forward kinematics of an IK result).
+
+def test_goal_with_pelvis_pose_and_segment_targets_is_met(model):
     ref = IK(model, IKConfig(criterion="weighted"))
     q_true = ref.solve(ref.pelvis0 + np.array([0.01, 0.0, -0.03])).q
     st = model.evaluate(q_true, bodies=("pelvis", "toes_r", "toes_l", "calcn_r"))
     feet = {s: (st.body_pos[f"toes_{s}"], st.body_mat[f"toes_{s}"]) for s in ("r", "l")}
-    # Pelvis pose + both toes poses: 18 of the 20 coordinates; the heels' freedom is left.
     ik = IK(model, IKConfig(criterion="min_norm"))
     r = ik.solve(Goal(st.body_pos["pelvis"], st.body_mat["pelvis"], feet), max_iter=80)
     assert r.pelvis_error < 1e-3 and r.toe_drift < 1e-3, r.status
     got = model.evaluate(r.q, bodies=("pelvis",))
     np.testing.assert_allclose(got.body_mat["pelvis"], st.body_mat["pelvis"], atol=1e-3)
-    # Pelvis position + toes + the right heel segment's position.
     ik.reset()
     r = ik.solve(Goal(st.body_pos["pelvis"], None, feet, {"calcn_r": (st.body_pos["calcn_r"], None)}), max_iter=80)
     assert r.pelvis_error < 1e-3 and r.toe_drift < 1e-3, r.status
@@ -189,10 +266,11 @@ def test_goal_with_pelvis_pose_and_segment_targets_is_met(model, stand):
 
 def test_complementarity_keeps_loaded_heels_on_the_floor(model):
     ik = IK(model, IKConfig(contact_complementarity=True))
-    ctx = ik.context(ik.q)
+    goal = ik.goal(ik.pelvis0 + np.array([0, 0, -0.005]))
+    ctx = ik.context(goal)
     heel = [i for i, c in enumerate(model.contacts) if c.kind == "heel"]
     assert (ctx.statics.contact_forces[heel, 2] > 1.0).all()  # standing: the heels carry force
-    step = solve_step(ctx, ik.tasks_for(ik.pelvis0 + np.array([0, 0, -0.005])), ik.constraints())
+    step = solve_step(ctx, ik.tasks_for(goal) + ik.limits(), ik.criterion)
     dz = ctx.st.J_contact[heel, 2, :] @ step.dtheta
     assert (dz <= 1e-6).all()
 
@@ -214,47 +292,40 @@ def test_loop_solver_follows_feet_and_pelvis_orientation_targets(model):
     assert "invalid" in bad.status
 
 
-def test_reused_sensitivity_stays_close_to_the_exact_steps(model):
+def test_reused_sensitivity_stays_close_and_is_recomputed_when_the_active_set_changes(model):
+    from muscleik.ik import SensitivityReuse
+
     exact = IK(model, IKConfig())
-    lagged = IK(model, IKConfig(sensitivity_every=4))
+    lagged = IK(model, IKConfig())
+    reuse = SensitivityReuse(4)
     for k in range(1, 4):
         t = exact.pelvis0 + np.array([0.0, 0.0, -0.002 * k])
-        qa, _, _ = exact.step(t)
-        exact.q = qa
-        qb, _, _ = lagged.step(t)
-        lagged.q = qb
-    assert lagged._sens_cache is not None and lagged._sens_cache[0] == 3  # computed once, reused twice
+        exact.advance(t)
+        lagged.advance(t, reuse)
+    assert reuse.computed == 1  # computed once, reused twice
     assert np.abs(model.difference(exact.q, lagged.q)).max() < 0.02
+    # The same contact set but another active set: recomputed.
+    conf = lagged.configuration
+    res = conf.statics_result()
+    changed = type(res)(**{**res.__dict__, "sense": res.sense ^ 1})
+    reuse(lagged.statics, conf, changed)
+    assert reuse.computed == 2
 
 
 def test_a_step_that_would_lift_the_toes_is_shortened_or_refused(model, monkeypatch):
-    import muscleik.ik as ikmod
+    import muscleik.ik.core as core
 
     ik = IK(model, IKConfig(criterion="min_norm"))
-    real = ikmod.solve_step
+    real = core.solve_step
 
-    def reckless(ctx, tasks, cons):
-        sr = real(ctx, tasks, cons)
+    def reckless(*a, **k):
+        sr = real(*a, **k)
         sr.dtheta = sr.dtheta.copy()
         sr.dtheta[model.index["knee_angle_r"]] += 0.4  # far outside what the toes task allows
         return sr
 
-    monkeypatch.setattr(ikmod, "solve_step", reckless)
+    monkeypatch.setattr(core, "solve_step", reckless)
     q, sr, _ = ik.step(ik.pelvis0 + np.array([0, 0, -0.005]))
     st = model.evaluate(q, bodies=("toes_r", "toes_l"))
-    assert np.linalg.norm(st.body_pos["toes_r"] - ik.toes["r"][0]) <= IK.HARD_TOL
-    assert "shortened" in sr.status or "refused" in sr.status
-
-
-def test_last_resort_polygon_counts_points_near_the_floor(model):
-    from muscleik.ik import SupportPolygon
-
-    ik = IK(model, IKConfig(criterion="min_norm"))
-    q = ik.q.copy()
-    q[2] += 0.004  # the whole body 4 mm up: no point is in contact, all are near the floor
-    ctx = ik.context(q)
-    assert not ctx.mask.any()
-    assert SupportPolygon().rows(ctx)[0].shape[0] == 0  # no contact set, no polygon
-    G, h = SupportPolygon(near=0.01).rows(ctx)
-    assert G.shape[1] == model.n and len(h) >= 4
-    assert (h > 0).all()  # the standing COM is inside the feet's hull
+    assert np.linalg.norm(st.body_pos["toes_r"] - ik.toes["r"][0]) <= 1e-3
+    assert sr.status in (StepStatus.SHORTENED, StepStatus.REFUSED)

@@ -44,8 +44,11 @@ class Targets:
 class SolveResult:
     """Posture from one solver step: independent human joint angles (rad) by joint name.
 
-    status "ok", or names the task that could not be met ("pelvis unreachable", "nan target");
-    the joints are always finite and within the model's hard constraints.
+    status: "ok"; "invalid target (NaN/inf)" (the posture did not move); or "<task> not met",
+    naming the highest-priority task or limit whose rows the tick could not meet (e.g.
+    "pelvis position not met"), with the residuals per task in `extra` (metres, radians or
+    newtons, named in the key). For display and counting only; the joints are always finite and
+    within the model's hard constraints.
     """
 
     joints: Mapping[str, float]

@@ -1,0 +1,322 @@
+"""The IK: goals in, postures out, one hierarchical step at a time (see `muscleik.ik.solver`)."""
+
+from __future__ import annotations
+
+import inspect
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Iterable
+
+import numpy as np
+
+from muscleik.ik.config import (CONVERGED_STEP, HALVINGS, HARD_TOL, MET_TOL, STALLED_STEP, IKConfig, Level)
+from muscleik.ik.configuration import Configuration, StepContext
+from muscleik.ik.criteria import Criterion
+from muscleik.ik.limits import (Floor, GroundPushes, JointLimitsAndTrustRegion, LoadedHeelsStay, MuscleCapacity,
+                                PassiveFloor, SupportPolygon, com_outside, joint_range)
+from muscleik.ik.solver import LexicographicSolver, StepResult, StepStatus, solve_step
+from muscleik.ik.tasks import BodyPosition, pose_tasks
+from muscleik.model import SIDES, Model, State
+from muscleik.statics import Statics, StaticsResult
+
+
+@dataclass(frozen=True)
+class Goal:
+    """Targets of one IK solve (world frame, m): the pelvis position (NaN = free axis), optionally
+    the pelvis orientation (3×3) and per-side toes poses {"r"|"l": (pos (3,), mat (3,3))};
+    sides not given keep their toes where they were at `reset`. `segments`: soft targets,
+    body name -> (pos (3,), mat (3,3) or None). `demand` (n,): M q̈ + c(q, q̇) in independent
+    coordinates for timed input (N or N·m), passed to the statics; None = static."""
+
+    pelvis: np.ndarray
+    pelvis_mat: np.ndarray | None = None
+    feet: dict | None = None
+    segments: dict | None = None
+    demand: np.ndarray | None = None
+
+    def is_valid(self) -> bool:
+        """False for NaN/inf anywhere but free pelvis axes (and for an all-free pelvis)."""
+        p = np.asarray(self.pelvis, float)
+        arrays = [] if self.pelvis_mat is None else [np.asarray(self.pelvis_mat, float)]
+        for pos, mat in list((self.feet or {}).values()) + list((self.segments or {}).values()):
+            arrays += [np.asarray(pos, float)] + ([] if mat is None else [np.asarray(mat, float)])
+        if self.demand is not None:
+            arrays.append(np.asarray(self.demand, float))
+        return (p.shape == (3,) and not np.isinf(p).any() and not np.isnan(p).all()
+                and all(np.isfinite(a).all() for a in arrays))
+
+
+class Outcome(Enum):
+    """How an `IK.solve` ended."""
+
+    MET = "ok"  # every level within `MET_TOL`
+    UNMET = "not met"  # a level's residual stayed above `MET_TOL`: `IKState.unmet` says which
+    INVALID_TARGET = "invalid target (NaN/inf)"  # refused before any step; the posture did not move
+
+
+@dataclass
+class IKState:
+    """Outcome of `IK.solve` for one target. `residuals`: per task or limit name, (level, value in
+    its unit, unit) on the nonlinear model at the returned posture."""
+
+    q: np.ndarray
+    outcome: Outcome
+    iterations: int
+    pelvis_error: float
+    toe_drift: float
+    statics: StaticsResult | None
+    state: State
+    step_ms: list = field(default_factory=list)
+    residuals: dict = field(default_factory=dict)
+
+    @property
+    def unmet(self) -> list[tuple[Level, str, float, str]]:
+        """Levels not met, highest first: (level, name, residual, unit)."""
+        out = [(lv, name, v, u) for name, (lv, v, u) in self.residuals.items() if v > MET_TOL[u]]
+        return sorted(out, key=lambda r: r[0])
+
+    @property
+    def status(self) -> str:
+        """A display string ("ok", or the highest unmet level and its residual). Not for parsing:
+        use `outcome` and `unmet`."""
+        if self.outcome is not Outcome.UNMET or not self.unmet:
+            return self.outcome.value
+        lv, name, v, u = self.unmet[0]
+        shown = f"{1000 * v:.1f} mm" if u == "m" else (f"{v:.3f} rad" if u == "rad" else f"{v:.0f} N")
+        return f"{name} not met ({shown})"
+
+
+def _statics_accepts(name: str) -> bool:
+    return name in inspect.signature(Statics.solve).parameters
+
+
+class IK:
+    """Hierarchical IK steps on a model; warm-starts from its last posture (for `track`).
+
+    The posture lives in `configuration` (explicit state): `ik.q = q` (or `update(q)`) moves it,
+    `ik.q` is read-only, `current_state()` is the state at the current posture.
+    """
+
+    def __init__(self, model: Model, config: IKConfig = IKConfig(), q0: np.ndarray | None = None):
+        self.model = model
+        self.config = config
+        self.lower, self.upper = joint_range(model, config.joint_limits)
+        self.statics = Statics(model, config.ground, heel_pad=config.heel_pad, heel_spring=config.heel_spring)
+        self.q0 = model.standing_posture() if q0 is None else np.array(q0, float)
+        self.criterion = Criterion(config.criterion, self.q0, config.posture_weight, config.effort_weight)
+        # Floor rows for the points not on the toes segments (whose pose is the FEET task);
+        # `_checked` and the residuals look at every point.
+        heels = np.array([model.m.body(c.body).name not in ("toes_r", "toes_l") for c in model.contacts], bool)
+        self._limits = (JointLimitsAndTrustRegion(self.lower, self.upper), Floor(heels))
+        self._floor_all = Floor()
+        self.solver = LexicographicSolver()
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    @property
+    def q(self) -> np.ndarray:
+        return self.configuration.q
+
+    @q.setter
+    def q(self, q: np.ndarray) -> None:
+        self.configuration.update(q)
+
+    def update(self, q: np.ndarray, state: State | None = None) -> None:
+        """Move to posture q (optionally with its already evaluated state, force bounds included)."""
+        self.configuration.update(q, state)
+
+    def current_state(self) -> State:
+        """Geometry and force bounds at the current posture (evaluated once per posture)."""
+        return self.configuration.state
+
+    def _bodies(self) -> tuple[str, ...]:
+        """Bodies the state carries (the toes, the pelvis and any goal segments)."""
+        return self.configuration.bodies
+
+    def reset(self, q: np.ndarray | None = None) -> None:
+        """Back to the start posture (or `q`); the toes anchors are taken there."""
+        self.configuration = Configuration(self.model, self.statics, self.config, self.q0 if q is None else q)
+        st = self.configuration.state
+        self.toes = {s: (st.body_pos[f"toes_{s}"].copy(), st.body_mat[f"toes_{s}"].copy()) for s in SIDES}
+        self.pelvis0 = st.body_pos["pelvis"].copy()
+        self.pelvis_mat0 = st.body_mat["pelvis"].copy()
+
+    # ------------------------------------------------------------------ the objects of a step
+    def goal(self, target) -> Goal:
+        return target if isinstance(target, Goal) else Goal(np.asarray(target, float))
+
+    def tasks_for(self, target) -> list:
+        """Task objects for a `Goal` (or a bare pelvis position)."""
+        goal = self.goal(target)
+        cfg = self.config
+        axes = (2,) if cfg.pelvis == "height" else (0, 1, 2)
+        tasks = [BodyPosition("pelvis", np.asarray(goal.pelvis, float), Level.PELVIS, "pelvis position", axes)]
+        mat = goal.pelvis_mat if goal.pelvis_mat is not None else (self.pelvis_mat0 if cfg.pelvis_orientation == "fixed" else None)
+        if mat is not None:
+            tasks += pose_tasks("pelvis", tasks[0].target, np.asarray(mat, float), Level.PELVIS, "pelvis")[1:]
+        feet = goal.feet or {}
+        for s in SIDES:
+            p, R = feet.get(s, self.toes[s])
+            tasks += pose_tasks(f"toes_{s}", p, R, Level.FEET, f"toes_{s}")
+        for body, (p, R) in (goal.segments or {}).items():
+            tasks += pose_tasks(body, p, R, Level.SEGMENTS, body)
+        return tasks
+
+    def limits(self, statics_feasible: bool = True) -> list:
+        """Limit objects of a step (force rows only with the muscle criterion and a statics solution)."""
+        cfg = self.config
+        out = list(self._limits)
+        if cfg.balance == "static":
+            out.append(SupportPolygon())
+        if cfg.criterion == "muscle" and statics_feasible:
+            if cfg.contact_complementarity:
+                out.append(LoadedHeelsStay())
+            out += [MuscleCapacity(), GroundPushes()]
+            if cfg.lower_rows == "hard":
+                out.append(PassiveFloor())
+        return out
+
+    def statics_options(self, goal: Goal) -> dict:
+        """Keyword arguments for `Statics.solve`: the goal's demand and, in dynamic balance, the
+        root residual weights (used once the statics accepts them)."""
+        kw = {}
+        if goal.demand is not None:
+            if not _statics_accepts("demand"):
+                raise NotImplementedError("this statics cannot take a dynamic demand yet (Statics.solve(demand=...))")
+            kw["demand"] = np.asarray(goal.demand, float)
+        if self.config.balance == "dynamic" and _statics_accepts("residual_weight"):
+            kw["residual_weight"] = self.config.root_residual_weight
+        return kw
+
+    def context(self, goal: Goal | None = None, sensitivity=None) -> StepContext:
+        """What the step's objects see at the current posture. `sensitivity(statics, conf, res)`
+        -> (∂f/∂θ, ∂x/∂θ) replaces the exact computation (the loop solver's reuse policy)."""
+        conf = self.configuration
+        res = dfdq = dxdq = None
+        if self.config.criterion == "muscle":
+            conf.set_statics_options(self.statics_options(goal or Goal(self.pelvis0)))
+            res = conf.statics_result()
+            if res.feasible:
+                if sensitivity is None:
+                    dfdq, dxdq = self.statics.sensitivity(conf.q, res, conf.state, full=True)
+                else:
+                    dfdq, dxdq = sensitivity(self.statics, conf, res)
+        return StepContext(self.model, self.config, conf, res, dfdq, dxdq)
+
+    # ------------------------------------------------------------------ one step
+    def step(self, target, sensitivity=None) -> tuple[np.ndarray, StepResult, StepContext]:
+        """One step from the current posture toward a `Goal` or pelvis target (world, m). Does not
+        move: returns the new posture (call `update` / `ik.q = q` to take it)."""
+        goal = self.goal(target)
+        if not goal.is_valid():
+            raise ValueError("invalid target (NaN/inf): " + repr(goal.pelvis))
+        if goal.segments:
+            self.configuration.need_bodies(tuple(goal.segments))
+        ctx = self.context(goal, sensitivity)
+        tasks = self.tasks_for(goal)
+        sr = solve_step(ctx, tasks + self.limits(ctx.dfdq is not None), self.criterion, self.solver)
+        q, sr.state = self._checked(ctx, sr, tasks)
+        return q, sr, ctx
+
+    def advance(self, target, sensitivity=None) -> StepResult:
+        """`step` and take it (the checked state is reused for the next step)."""
+        q, sr, _ = self.step(target, sensitivity)
+        self.configuration.update(q, sr.state)
+        return sr
+
+    def _checked(self, ctx: StepContext, sr: StepResult, tasks) -> tuple[np.ndarray, State]:
+        """q ⊕ Δθ, halved (up to `HALVINGS` times) until the hard levels hold on the nonlinear
+        model: the toes stay within `HARD_TOL` of their targets and no point goes below the floor
+        (or no worse than at the start of the step). The QP meets them to first order only."""
+        feet = [t for t in tasks if t.level == Level.FEET and t.unit == "m"]
+        floor = self._floor_all
+
+        def violation(st: State) -> float:
+            return max([t.error(st) for t in feet] + [floor.residual_at(_StateOnly(self.model, self.config, st))])
+
+        before = None
+        d = sr.dtheta
+        conf = self.configuration
+        for k in range(HALVINGS + 1):
+            q = self.model.integrate(conf.q, d)
+            st = self.model.evaluate(q, bodies=conf.bodies, bounds=self.config.criterion == "muscle")
+            after = violation(st)
+            if after > HARD_TOL and before is None:
+                before = violation(conf.state)
+            if after <= max(before or 0.0, HARD_TOL):
+                if k:
+                    sr.status, sr.halvings, sr.dtheta = StepStatus.SHORTENED, k, d
+                return q, st
+            d = 0.5 * d
+        sr.status, sr.halvings, sr.dtheta = StepStatus.REFUSED, HALVINGS, np.zeros_like(sr.dtheta)
+        return conf.q.copy(), conf.state
+
+    # ------------------------------------------------------------------ solving for a target
+    def residuals(self, goal: Goal) -> dict:
+        """Per task and limit: (level, residual in its unit, unit) at the current posture."""
+        conf = self.configuration
+        conf.set_statics_options(self.statics_options(goal))
+        feasible = self.config.criterion != "muscle" or conf.statics_result().feasible
+        out = {}
+        for o in self.tasks_for(goal) + self.limits(True):
+            out[o.name] = (o.level, o.residual_at(conf), o.unit)
+        if not feasible:
+            out.setdefault("muscle capacity", (Level.FORCES, MuscleCapacity().residual_at(conf), "N"))
+        return out
+
+    def solve(self, target, max_iter: int = 40, tol: float = 2e-4) -> IKState:
+        """Iterate steps until the targets are reached or the steps stop. Never returns NaN; an
+        invalid target (NaN/inf) is refused without moving (`Outcome.INVALID_TARGET`)."""
+        goal = self.goal(target)
+        conf = self.configuration
+        if not goal.is_valid():
+            st = conf.state
+            return IKState(conf.q.copy(), Outcome.INVALID_TARGET, 0, float("nan"), self._drift(st), None, st)
+        if goal.segments:
+            conf.need_bodies(tuple(goal.segments))
+        tasks = self.tasks_for(goal)
+        pelvis = tasks[0]
+        feet = [t for t in tasks if t.level == Level.FEET and t.unit == "m"]
+        times = []
+        it = 0
+        for it in range(1, max_iter + 1):
+            t0 = time.perf_counter()
+            sr = self.advance(goal)
+            times.append((time.perf_counter() - t0) * 1e3)
+            moved = float(np.abs(sr.dtheta).max())
+            st = conf.state
+            err = max([pelvis.error(st)] + [t.error(st) for t in feet])
+            if moved < STALLED_STEP:
+                break
+            if moved < CONVERGED_STEP and err < tol and (self.config.balance == "dynamic"
+                                                         or com_outside(st, conf.contact_mask) <= tol):
+                break
+        st = conf.state
+        conf.set_statics_options(self.statics_options(goal))
+        res = conf.statics_result()
+        resid = self.residuals(goal)
+        outcome = Outcome.MET if all(v <= MET_TOL[u] or lv > Level.PELVIS for lv, v, u in resid.values()) else Outcome.UNMET
+        if pelvis.error(st) > max(tol, 1e-3):
+            outcome = Outcome.UNMET
+        return IKState(conf.q.copy(), outcome, it, pelvis.error(st), max(t.error(st) for t in feet), res, st, times,
+                       resid)
+
+    def _drift(self, st: State) -> float:
+        return max(float(np.linalg.norm(st.body_pos[f"toes_{s}"] - self.toes[s][0])) for s in SIDES)
+
+    def track(self, targets: Iterable, progress=None) -> list[IKState]:
+        """Follow a sequence of `Goal`s (or pelvis targets), warm-starting each frame from the last."""
+        out = []
+        for k, t in enumerate(targets):
+            out.append(self.solve(t))
+            if progress:
+                progress(k)
+        return out
+
+
+class _StateOnly:
+    """The few attributes a limit's `residual_at` reads, for a state not yet taken."""
+
+    def __init__(self, model, config, st):
+        self.model, self.config, self.state = model, config, st

@@ -1,0 +1,249 @@
+"""Limits: inequality rows of one step (joint range, trust region, floor, balance, force bounds).
+
+Each limit carries its level and says its rows; `residual_at(conf)` is how far the real
+(nonlinear) model is outside the limit at a configuration, in the limit's unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import ConvexHull
+
+from muscleik.ik.config import FLOOR_SLACK, LOADED_FORCE, ZERO_WEIGHT, Level
+from muscleik.ik.configuration import Configuration, StepContext
+from muscleik.ik.rows import Rows
+from muscleik.model import GRAVITY, Model, State
+
+
+def joint_range(model: Model, on: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of every independent coordinate (rad or m) from the model file's joint
+    ranges; ±inf for the root and unlimited joints, or for all when `on` is False. The model
+    itself is not changed (several IKs may share it)."""
+    lo = np.full(model.n, -np.inf)
+    hi = np.full(model.n, np.inf)
+    if on:
+        for k, j in enumerate(model.joint_ids):
+            if model.m.jnt_limited[j]:
+                lo[model.n_root + k], hi[model.n_root + k] = model.m.jnt_range[j]
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class JointLimitsAndTrustRegion:
+    """θ_min ≤ θ + Δθ ≤ θ_max and |Δθ| ≤ `max_joint_step` (a posture already past a limit may
+    stay where it is): the solver's simple bounds."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    level: Level = Level.HARD
+    name: str = "joint limits and trust region"
+    unit: str = "rad"
+
+    def rows(self, ctx: StepContext) -> Rows:
+        model, step = ctx.model, ctx.config.max_joint_step
+        lo = np.full(model.n, -step)
+        hi = np.full(model.n, step)
+        qj = ctx.q[model.nq_root:]
+        j = slice(model.n_root, None)
+        lo[j] = np.minimum(np.maximum(self.lower[j] - qj, -step), 0.0)
+        hi[j] = np.maximum(np.minimum(self.upper[j] - qj, step), 0.0)
+        return Rows(self.level, self.name, np.eye(model.n), lo, hi, "rad", simple=True)
+
+    def residual_at(self, conf: Configuration) -> float:
+        m = conf.model
+        qj = conf.q[m.nq_root:]
+        j = slice(m.n_root, None)
+        return float(max(0.0, (self.lower[j] - qj).max(initial=0.0), (qj - self.upper[j]).max(initial=0.0)))
+
+
+def _floor(ctx_model: Model, config) -> np.ndarray:
+    """Lowest allowed height (m) of every foot point: 0, or −pad for heels on a spring pad."""
+    floor = np.zeros(len(ctx_model.contacts))
+    if config.heel_spring > 0:
+        heel = np.array([c.kind == "heel" for c in ctx_model.contacts])
+        floor[heel] = -config.heel_pad
+    return floor
+
+
+@dataclass(frozen=True)
+class Floor:
+    """Every foot point stays on or above the floor: z + J_z Δθ ≥ floor.
+
+    `points`: the points with rows (default all). The IK gives rows to the points not on a
+    segment whose pose is a task (the heels): rows repeating what the feet poses already fix
+    make the active set degenerate, which dual active-set solvers handle badly.
+    """
+
+    points: np.ndarray | None = None  # bool (k,)
+    level: Level = Level.HARD
+    name: str = "floor"
+    unit: str = "m"
+
+    def rows(self, ctx: StepContext) -> Rows:
+        sel = slice(None) if self.points is None else self.points
+        z = ctx.st.contact_pos[sel, 2]
+        lo = -(np.maximum(z - _floor(ctx.model, ctx.config)[sel], 0.0) + FLOOR_SLACK)
+        return Rows(self.level, self.name, ctx.st.J_contact[sel, 2, :], lo, np.full(len(z), np.inf), "m")
+
+    def residual_at(self, conf: Configuration) -> float:
+        z = conf.state.contact_pos[:, 2]
+        return float(max(0.0, (_floor(conf.model, conf.config) - z).max()))
+
+
+@dataclass(frozen=True)
+class LoadedHeelsStay:
+    """Contact complementarity within a step: a heel point that carries force in the current
+    statics (normal force > `LOADED_FORCE`) cannot leave the floor in this step; it may rise
+    once the statics no longer loads it. Option `contact_complementarity`."""
+
+    level: Level = Level.CONTACT
+    name: str = "loaded heels stay"
+    unit: str = "m"
+
+    def rows(self, ctx: StepContext) -> Rows:
+        n = ctx.model.n
+        if ctx.statics is None or not ctx.statics.feasible:
+            return Rows.empty(self.level, self.name, n, "m")
+        heel = np.array([c.kind == "heel" for c in ctx.model.contacts])
+        loaded = heel & (ctx.statics.contact_forces[:, 2] > LOADED_FORCE)
+        k = int(loaded.sum())
+        return Rows(self.level, self.name, ctx.st.J_contact[loaded, 2, :], np.full(k, -np.inf),
+                    np.full(k, FLOOR_SLACK), "m")
+
+    def residual_at(self, conf: Configuration) -> float:
+        return 0.0  # a condition on the step, not on a posture
+
+
+def com_outside(st: State, mask: np.ndarray) -> float:
+    """How far (m) the COM's ground projection lies outside the hull of the points in `mask`
+    (0 inside; 1 m when fewer than three points carry the body)."""
+    pts = st.contact_pos[mask, :2]
+    if len(pts) < 3:
+        return 1.0
+    hull = ConvexHull(pts)
+    return max(0.0, float((hull.equations[:, :2] @ st.com[:2] + hull.equations[:, 2]).max()))
+
+
+def _depth_inside(st: State, mask: np.ndarray) -> float:
+    """How far (m) the COM's ground projection lies inside the hull of the points in `mask`
+    (negative outside; −1 m with fewer than three points)."""
+    pts = st.contact_pos[mask, :2]
+    if len(pts) < 3:
+        return -1.0
+    hull = ConvexHull(pts)
+    return -float((hull.equations[:, :2] @ st.com[:2] + hull.equations[:, 2]).max())
+
+
+@dataclass(frozen=True)
+class SupportPolygon:
+    """Ground projection of the COM inside the convex hull of the points in contact, with
+    `polygon_margin` (eq. 24). Static balance only."""
+
+    level: Level = Level.BALANCE
+    name: str = "COM over the support polygon"
+    unit: str = "m"
+
+    def rows(self, ctx: StepContext) -> Rows:
+        st, mask = ctx.st, ctx.mask
+        pts = st.contact_pos[mask, :2]
+        if len(pts) < 3:
+            return Rows.empty(self.level, self.name, ctx.model.n, "m")
+        hull = ConvexHull(pts)
+        nrm, off = hull.equations[:, :2], hull.equations[:, 2]  # n·p + off ≤ 0 inside
+        hi = -off - nrm @ st.com[:2] - ctx.config.polygon_margin
+        G = [nrm @ st.J_com[:2]]
+        # The polygon is that of the contacts at the start of the step: a heel that leaves the
+        # floor in the step shrinks it. So the heels in contact may leave only where the COM
+        # is already over the other contacts (within the margin); otherwise they stay down.
+        heel = mask & np.array([c.kind == "heel" for c in ctx.model.contacts])
+        if heel.any() and _depth_inside(st, mask & ~heel) < ctx.config.polygon_margin:
+            G.append(st.J_contact[heel, 2, :])
+            hi = np.concatenate([hi, np.full(int(heel.sum()), FLOOR_SLACK)])
+        return Rows(self.level, self.name, np.vstack(G), np.full(len(hi), -np.inf), hi, "m")
+
+    def residual_at(self, conf: Configuration) -> float:
+        return com_outside(conf.state, conf.contact_mask)
+
+
+@dataclass(frozen=True)
+class MuscleCapacity:
+    """f(θ+Δθ) ≤ f_max(θ+Δθ), linearised (the paper's upper force-bound rows); rows scaled to
+    fractions of each muscle's maximum isometric force. `residual_at`: where the statics has no
+    solution, the largest shortfall (N or N·m) of a coordinate the muscles cannot hold."""
+
+    level: Level = Level.FORCES
+    name: str = "muscle capacity"
+    unit: str = "N"
+
+    def rows(self, ctx: StepContext) -> Rows:
+        if ctx.dfdq is None or ctx.statics is None:
+            return Rows.empty(self.level, self.name, ctx.model.n, "N")
+        st, f, res = ctx.st, ctx.statics.forces, ctx.statics
+        dmax = st.df_max_dL[:, None] * (-st.B.T)
+        # A muscle held at its bound moves with that bound (its ∂f/∂θ is the bound's, by the
+        # active-set sensitivity): its row would be 0·Δθ ≤ 0 up to rounding, so it is left out.
+        up = ~res.active_upper
+        G = (ctx.dfdq - dmax)[up]
+        hi = np.maximum(st.f_max - f, 0.0)[up]
+        return Rows(self.level, self.name, G, np.full(len(hi), -np.inf), hi, "N",
+                    scale=1.0 / ctx.model.muscle.f0[up])
+
+    def residual_at(self, conf: Configuration) -> float:
+        res = conf.statics_result()
+        if res.feasible:
+            return 0.0
+        return max((abs(v) for _, v in res.infeasible_dofs), default=0.0)
+
+
+@dataclass(frozen=True)
+class PassiveFloor:
+    """f(θ+Δθ) ≥ f_min(θ+Δθ), linearised (the lower force-bound rows), as fractions of max force."""
+
+    level: Level = Level.PASSIVE
+    name: str = "muscle passive floor"
+    unit: str = "N"
+
+    def rows(self, ctx: StepContext) -> Rows:
+        if ctx.dfdq is None or ctx.statics is None:
+            return Rows.empty(self.level, self.name, ctx.model.n, "N")
+        st, f, res = ctx.st, ctx.statics.forces, ctx.statics
+        dmin = st.df_min_dL[:, None] * (-st.B.T)
+        lo_ = ~res.active_lower
+        G = (ctx.dfdq - dmin)[lo_]
+        lo = -np.maximum(f - st.f_min, 0.0)[lo_]
+        return Rows(self.level, self.name, G, lo, np.full(len(lo), np.inf), "N",
+                    scale=1.0 / ctx.model.muscle.f0[lo_])
+
+    def residual_at(self, conf: Configuration) -> float:
+        return 0.0  # met by the statics at every posture where it has a solution
+
+
+@dataclass(frozen=True)
+class GroundPushes:
+    """The ground can only push: contact pyramid weights β + ∂β/∂θ Δθ ≥ 0 (the contact-force
+    counterpart of the muscle rows), scaled by the body weight. Keeps a step from leading into a
+    posture whose statics needs the floor to pull."""
+
+    level: Level = Level.FORCES
+    name: str = "ground pushes only"
+    unit: str = "N"
+
+    def rows(self, ctx: StepContext) -> Rows:
+        if ctx.dxdq is None or ctx.statics is None or ctx.statics.ground != "contact":
+            return Rows.empty(self.level, self.name, ctx.model.n, "N")
+        nm = len(ctx.model.muscle_names)
+        pts = ctx.statics.contact_mask.copy()
+        if ctx.config.heel_spring > 0:  # spring heels are not force unknowns
+            pts &= np.array([c.kind != "heel" for c in ctx.model.contacts])
+        nb = 4 * int(pts.sum())  # the pyramid weights follow the muscles; any other unknowns after them
+        beta = ctx.statics.x[nm:nm + nb]
+        dbeta = ctx.dxdq[nm:nm + nb]
+        free = beta > ZERO_WEIGHT  # a weight at zero moves with its bound (0): its row is 0·Δθ ≥ 0
+        lo = -beta[free]
+        return Rows(self.level, self.name, dbeta[free], lo, np.full(len(lo), np.inf), "N",
+                    scale=1.0 / (ctx.st.total_mass * GRAVITY))
+
+    def residual_at(self, conf: Configuration) -> float:
+        return 0.0

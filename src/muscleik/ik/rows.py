@@ -1,0 +1,50 @@
+"""What every task and limit returns: rows lo ≤ G Δθ ≤ hi at its level, in its own unit."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from muscleik.ik.config import Level
+
+
+@dataclass(frozen=True)
+class Rows:
+    """lo ≤ G Δθ ≤ hi (equalities: lo = hi; one-sided: ±inf), in `unit` ("m", "rad", "N").
+
+    `scale` multiplies the rows before they reach the solver, so that the residuals of one level
+    are commensurate (e.g. muscle rows as fractions of the muscle's maximum force); residuals are
+    reported in `unit`. `simple=True`: G is the identity (the solver's simple bounds).
+    """
+
+    level: Level
+    name: str
+    G: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    unit: str
+    scale: np.ndarray | float = 1.0
+    simple: bool = False
+
+    @staticmethod
+    def empty(level: Level, name: str, n: int, unit: str) -> "Rows":
+        return Rows(level, name, np.zeros((0, n)), np.zeros(0), np.zeros(0), unit)
+
+    def __len__(self) -> int:
+        return len(self.lo)
+
+    def violation(self, dtheta: np.ndarray) -> np.ndarray:
+        """Per-row violation (≥ 0, in `unit`) of the rows at step Δθ."""
+        r = self.G @ dtheta
+        return np.maximum(self.lo - r, 0.0) + np.maximum(r - self.hi, 0.0)
+
+    def residual(self, dtheta: np.ndarray) -> float:
+        """Euclidean norm of the violation (in `unit`)."""
+        return float(np.linalg.norm(self.violation(dtheta))) if len(self) else 0.0
+
+
+def clip_norm(e: np.ndarray, limit: float) -> np.ndarray:
+    """`e` shortened to norm `limit` (the trust region of a task's error)."""
+    nrm = float(np.linalg.norm(e))
+    return e * (limit / nrm) if nrm > limit else e

@@ -1,0 +1,264 @@
+"""One IK step: stack the rows of every task and limit by level and solve the hierarchy.
+
+The step is the lexicographic (hierarchical) QP
+
+    level 0 … L:  minimise ‖v_k‖² over Δθ, where v_k is the violation of level k's rows,
+                  keeping every higher level's violation at what it achieved;
+    last:         minimise ½ΔθᵀHΔθ + fᵀΔθ (the criterion and relaxation) in what is left,
+
+solved in one call by daqp's hierarchical mode (`break_points`): each level's rows are softened,
+its least violation found and frozen before the next level is added. daqp weighs a slack
+against the criterion with a fixed factor (ρ = 1e-6 on a unit-curvature criterion), so a lower
+level can move a higher one's residual by at most about `ORDER_TOL` (checked in the tests
+against solving the levels one at a time with another QP solver). Levels whose rows are empty
+are skipped; the stacker never looks at what produced the rows.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from enum import Enum
+from typing import Sequence
+
+import daqp
+import numpy as np
+
+from muscleik.ik.config import ORDER_TOL, Level
+from muscleik.ik.configuration import StepContext
+from muscleik.ik.rows import Rows
+from muscleik.model import State
+
+_EQ = 5  # daqp sense: equality
+_SOLVED = (1, 2)  # daqp exit flags: optimal, optimal with soft constraints relaxed
+
+
+class StepStatus(Enum):
+    """What became of one step."""
+
+    TAKEN = "taken"
+    SHORTENED = "shortened"  # halved until the hard levels held on the nonlinear model
+    REFUSED = "refused"  # even the last halving broke the hard levels: Δθ = 0
+    SOLVER_FAILED = "solver failed"  # the QP solver returned no solution: Δθ = 0
+
+
+@dataclass(frozen=True)
+class Residual:
+    """What a step could not remove from one task's or limit's rows (linearised), in `unit`."""
+
+    level: Level
+    name: str
+    value: float
+    unit: str
+
+
+@dataclass
+class StepResult:
+    dtheta: np.ndarray
+    status: StepStatus
+    residuals: tuple[Residual, ...] = ()
+    qp_ms: float = 0.0
+    halvings: int = 0
+    levels: tuple[Level, ...] = ()  # the levels that had rows
+    state: State | None = None  # the model state at the checked new posture (set by `IK.step`)
+
+    def residual(self, level: Level) -> float:
+        """Largest residual of a level (0 when it had no rows)."""
+        return max((r.value for r in self.residuals if r.level == level), default=0.0)
+
+
+@dataclass(frozen=True)
+class StackedQP:
+    """min ½xᵀHx + fᵀx, lo ≤ x ≤ hi, bl ≤ A x ≤ bu, rows grouped by level (daqp's layout)."""
+
+    H: np.ndarray
+    f: np.ndarray
+    A: np.ndarray
+    bu: np.ndarray  # simple bounds first, then the rows
+    bl: np.ndarray
+    sense: np.ndarray
+    break_points: np.ndarray  # end index (into bu) of each level, simple bounds included
+    levels: tuple[Level, ...]
+    rows: tuple[Rows, ...]  # the non-simple rows, in stacking order
+
+
+def stack(H: np.ndarray, f: np.ndarray, rows: Sequence[Rows]) -> StackedQP:
+    n = H.shape[0]
+    lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+    for r in rows:
+        if r.simple:
+            if r.level != min(x.level for x in rows):
+                raise ValueError(f"{r.name}: simple bounds must sit in the highest level")
+            lo, hi = np.maximum(lo, r.lo), np.minimum(hi, r.hi)
+    general = sorted((r for r in rows if not r.simple and len(r)), key=lambda r: r.level)
+    A, bl, bu, ends, levels = [], [lo], [hi], [], []
+    count = n
+    top = min((r.level for r in rows), default=Level.HARD)
+    for r in general:
+        if levels and r.level != levels[-1]:
+            ends.append(count)
+        if not levels or r.level != levels[-1]:
+            levels.append(r.level)
+        s = np.broadcast_to(np.asarray(r.scale, float), (len(r),))
+        A.append(r.G * s[:, None])
+        bl.append(r.lo * s)
+        bu.append(r.hi * s)
+        count += len(r)
+    if levels and levels[0] != top:  # the simple bounds form a level of their own
+        ends.insert(0, n)
+        levels.insert(0, top)
+    ends.append(count)
+    if not levels:
+        levels = [top]
+    A = np.vstack(A) if A else np.zeros((0, n))
+    bl, bu = np.concatenate(bl), np.concatenate(bu)
+    sense = np.zeros(len(bu), dtype=np.int32)
+    # Equalities stay plain two-sided rows (bl = bu): daqp's hierarchical mode softens only those.
+    return StackedQP(H, f, A, bu, bl, sense, np.array(ends, dtype=np.int32), tuple(levels), tuple(general))
+
+
+def residuals(rows: Sequence[Rows], dtheta: np.ndarray) -> tuple[Residual, ...]:
+    """Residual of every row set at step Δθ, in its unit."""
+    return tuple(Residual(r.level, r.name, r.residual(dtheta), r.unit) for r in rows if len(r))
+
+
+class LexicographicSolver:
+    """The hierarchical QP solved level by level with daqp's plain QP (its hierarchical mode was
+    measured to trade a level's residual against the criterion on these problems).
+
+    A level is first tried hard (one QP with the criterion as objective): if that is feasible,
+    the level is met exactly. Only a level that cannot be met gets a second QP,
+    min ‖v‖² + ε‖Δθ‖² over its row violations v, and its achieved violation is then
+    frozen (plus `ORDER_TOL`) for every lower level. Consecutive levels are tried together:
+    the levels above the one that was unmet at the previous step first (the only state kept: a
+    search hint that does not change the result), then that level alone, then all the rest.
+    Cost: 1 QP when every level is met, typically 4 when one is not.
+    """
+
+    def __init__(self):
+        self.hint: Level | None = None  # the first level that could not be met at the last solve
+
+    def solve(self, qp: StackedQP) -> tuple[np.ndarray | None, int]:
+        """Δθ of the hierarchy (None when a QP fails outright) and the number of QPs solved."""
+        n = qp.H.shape[0]
+        blocks = []  # per level: (G, lo, hi) in solver units
+        start = n
+        for end in qp.break_points:
+            blocks.append((qp.A[start - n:end - n], qp.bl[start:end], qp.bu[start:end]))
+            start = end
+        lo, hi = qp.bl[:n], qp.bu[:n]
+        L = len(blocks)
+        hint = qp.levels.index(self.hint) if self.hint in qp.levels else None
+        fixed: list = []
+        x = np.zeros(n)
+        final = False  # x is the criterion's minimiser over everything fixed so far
+        first_unmet = None
+        nqp = 0
+        k = 0
+        single = False
+        while k < L:
+            end = k + 1 if single else (hint if hint is not None and k < hint else L)
+            sol = self._hard(qp.H, qp.f, lo, hi, fixed + blocks[k:end])
+            nqp += 1
+            if sol is not None:
+                fixed += blocks[k:end]
+                x, final, k = sol, True, end
+                single = single or end == hint  # the level unmet last time: alone next
+                continue
+            if end - k > 1:
+                single = True  # narrow down to the first level that cannot be met
+                continue
+            relaxed = None
+            for reg in SLACK_REGS:  # a larger regulariser only where the dual solver fails
+                relaxed = self._least_violation(qp.H, qp.f, lo, hi, fixed, blocks[k], reg)
+                nqp += 1
+                if relaxed is not None:
+                    break
+            if relaxed is not None:
+                fixed.append(relaxed[0])
+                x, final = relaxed[1], False
+            # else: the level is left out of this step (its residual says so); never a dead stop.
+            first_unmet = qp.levels[k] if first_unmet is None else first_unmet
+            k += 1
+            single = False
+        if not final:
+            # The criterion in the freedom left by every level as achieved.
+            sol = self._hard(qp.H, qp.f, lo, hi, fixed)
+            nqp += 1
+            x = sol if sol is not None else x
+        self.hint = first_unmet
+        return x, nqp
+
+    @staticmethod
+    def _hard(H, f, lo, hi, blocks):
+        if blocks:
+            A = np.vstack([b[0] for b in blocks])
+            bl = np.concatenate([lo] + [b[1] for b in blocks])
+            bu = np.concatenate([hi] + [b[2] for b in blocks])
+        else:
+            A, bl, bu = np.zeros((0, len(f))), lo, hi
+        x, _, flag, _ = daqp.solve(H, f, A, bu, bl, np.zeros(len(bu), dtype=np.int32), primal_tol=PRIMAL_TOL)
+        if flag not in _SOLVED or not np.isfinite(x).all():
+            return None
+        # Accept only verified solutions (daqp has been seen to return non-optimal exits).
+        r = A @ x
+        if len(r) and (np.maximum(bl[len(f):] - r, 0) + np.maximum(r - bu[len(f):], 0)).max() > VERIFY_TOL:
+            return None
+        return np.asarray(x, float)
+
+    def _least_violation(self, H, f, lo, hi, fixed, block, reg):
+        """min ‖v‖² + reg·‖x‖² s.t. fixed levels, lo − v ≤ G x ≤ hi + v, v ≥ 0.
+
+        The regulariser is the identity, not the criterion: the criterion's smallest curvature
+        (its damping) times a small weight made the dual solver fail on these problems, and x
+        here only serves to measure v (the criterion acts in the final QP)."""
+        n = len(f)
+        G, l, u = block
+        m = len(l)
+        Hs = np.zeros((n + m, n + m))
+        Hs[:n, :n] = reg * np.eye(n)
+        Hs[n:, n:] = np.eye(m)
+        fs = np.zeros(n + m)
+        rows, bl, bu = [], [np.concatenate([lo, np.zeros(m)])], [np.concatenate([hi, np.full(m, np.inf)])]
+        for Gf, lf, uf in fixed:
+            rows.append(np.hstack([Gf, np.zeros((len(lf), m))]))
+            bl.append(lf)
+            bu.append(uf)
+        I = np.eye(m)
+        up, dn = np.isfinite(u), np.isfinite(l)  # one slack row per finite side (free rows confuse daqp)
+        rows += [np.hstack([G, -I])[up], np.hstack([G, I])[dn]]
+        bl += [np.full(int(up.sum()), -np.inf), l[dn]]
+        bu += [u[up], np.full(int(dn.sum()), np.inf)]
+        A = np.vstack(rows)
+        z, _, flag, _ = daqp.solve(Hs, fs, A, np.concatenate(bu), np.concatenate(bl), np.zeros(n + m + len(A), dtype=np.int32),
+                                   primal_tol=PRIMAL_TOL, eps_prox=PROX)
+        if flag not in _SOLVED or not np.isfinite(z).all():
+            return None
+        x = np.asarray(z[:n], float)
+        r = G @ x
+        v = np.maximum(l - r, 0.0) + np.maximum(r - u, 0.0)
+        return (G, l - v - FREEZE_TOL, u + v + FREEZE_TOL), x
+
+
+SLACK_REGS = (1e-8, 1e-6, 1e-4)  # weights of ‖Δθ‖² while a level's violation is minimised (first that solves)
+PROX = 1e-6  # daqp's proximal-point iterations for the slack QPs (their plain dual solve was seen to fail)
+FREEZE_TOL = 1e-9  # solver units: room added to a level's achieved violation when it is frozen
+PRIMAL_TOL = 1e-10  # solver units: daqp's feasibility tolerance (its default, 1e-6, would blur the order)
+VERIFY_TOL = 1e-8  # solver units: a QP solution must meet its rows to this
+
+
+def solve_step(ctx: StepContext, objects: Sequence, criterion, solver: "LexicographicSolver | None" = None) -> StepResult:
+    """Rows of every task and limit object, the criterion's (H, f), one hierarchical QP."""
+    t0 = time.perf_counter()
+    n = ctx.model.n
+    rows = [o.rows(ctx) for o in objects]
+    H, f = criterion.terms(ctx)
+    qp = stack(H, f, rows)
+    x, _ = (solver or LexicographicSolver()).solve(qp)
+    ms = (time.perf_counter() - t0) * 1e3
+    if x is None:
+        z = np.zeros(n)
+        return StepResult(z, StepStatus.SOLVER_FAILED, residuals(rows, z), ms, levels=qp.levels)
+    # The simple bounds hold exactly (daqp keeps them hard up to rounding): clip the rounding.
+    x = np.clip(x, qp.bl[:n], qp.bu[:n])
+    return StepResult(x, StepStatus.TAKEN, residuals(rows, x), ms, levels=qp.levels)

@@ -1,0 +1,92 @@
+"""Tasks: targets for segments, each with its level, its rows and its error on the real model.
+
+A task's rows ask J Δθ = e with its error e clipped to the trust region (`max_pelvis_step` m,
+`max_joint_step` rad), so a far target is approached step by step. `error(st)` is the distance
+still to go on the nonlinear model, in the task's unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from muscleik.ik.config import Level
+from muscleik.ik.configuration import StepContext
+from muscleik.ik.rows import Rows, clip_norm
+from muscleik.model import State
+
+
+def rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """World-frame rotation vector ω (rad) with exp(ω) R = R_target."""
+    qt, qc = np.zeros(4), np.zeros(4)
+    mujoco.mju_mat2Quat(qt, np.ascontiguousarray(R_target).reshape(-1))
+    mujoco.mju_mat2Quat(qc, np.ascontiguousarray(R).reshape(-1))
+    conj = np.zeros(4)
+    mujoco.mju_negQuat(conj, qc)
+    qe = np.zeros(4)
+    mujoco.mju_mulQuat(qe, qt, conj)
+    w = np.zeros(3)
+    mujoco.mju_quat2Vel(w, qe, 1.0)
+    return w
+
+
+@dataclass(frozen=True)
+class BodyPosition:
+    """A segment's origin at a world position; NaN components are free axes."""
+
+    body: str
+    target: np.ndarray
+    level: Level
+    name: str
+    axes: tuple[int, ...] = (0, 1, 2)
+    unit: str = "m"
+
+    def _axes(self) -> list[int]:
+        return [a for a in self.axes if np.isfinite(self.target[a])]
+
+    def rows(self, ctx: StepContext) -> Rows:
+        axes = self._axes()
+        st = ctx.st
+        e = clip_norm((self.target - st.body_pos[self.body])[axes], ctx.config.max_pelvis_step)
+        return Rows(self.level, self.name, st.J_body[self.body][:3][axes], e, e, "m")
+
+    def residual_at(self, conf) -> float:
+        """Distance (m) still to go at a `Configuration`."""
+        return self.error(conf.state)
+
+    def error(self, st: State) -> float:
+        axes = self._axes()
+        return float(np.linalg.norm((self.target - st.body_pos[self.body])[axes])) if axes else 0.0
+
+
+@dataclass(frozen=True)
+class BodyOrientation:
+    """A segment's orientation at a world rotation matrix."""
+
+    body: str
+    target: np.ndarray  # (3, 3)
+    level: Level
+    name: str
+    unit: str = "rad"
+
+    def rows(self, ctx: StepContext) -> Rows:
+        st = ctx.st
+        e = clip_norm(rotation_error(self.target, st.body_mat[self.body]), ctx.config.max_joint_step)
+        return Rows(self.level, self.name, st.J_body[self.body][3:], e, e, "rad")
+
+    def residual_at(self, conf) -> float:
+        """Rotation (rad) still to go at a `Configuration`."""
+        return self.error(conf.state)
+
+    def error(self, st: State) -> float:
+        return float(np.linalg.norm(rotation_error(self.target, st.body_mat[self.body])))
+
+
+def pose_tasks(body: str, pos: np.ndarray, mat: np.ndarray | None, level: Level, label: str) -> list:
+    """Position (and orientation, when given) of a segment, as two tasks of one level."""
+    out = [BodyPosition(body, np.asarray(pos, float), level, f"{label} position")]
+    if mat is not None:
+        out.append(BodyOrientation(body, np.asarray(mat, float), level, f"{label} orientation"))
+    return out
