@@ -123,7 +123,8 @@ def test_warm_start_gives_the_same_solution(model, stand):
             np.testing.assert_allclose(warm.forces, cold.forces, atol=1e-6)
 
 
-def test_sensitivity_grouping_matches_one_coordinate_at_a_time(model, squat):
+def test_sensitivity_grouping_matches_one_coordinate_at_a_time(exact, squat):
+    model = exact  # the leg grouping belongs to the finite-difference path
     s = Statics(model)
     assert s._groups_ok  # both legs are perturbed together in one model evaluation
     st = model.evaluate(squat)
@@ -147,3 +148,96 @@ def test_heel_spring_force_follows_the_heel_height(model, squat):
 def test_unknown_ground_model(model):
     with pytest.raises(ValueError, match="unknown ground model"):
         Statics(model, "magic")
+
+
+# ---------------------------------------------------------------------- closed-form derivatives
+@pytest.fixture(scope="module")
+def fitted():
+    return Model(geometry="fitted")
+
+
+@pytest.fixture(scope="module")
+def exact():
+    return Model(geometry="exact")
+
+
+def _near(model, q, seed, scale=0.01):
+    rng = np.random.default_rng(seed)
+    dq = rng.normal(0, scale, model.n)
+    dq[:6] = 0
+    return model.integrate(q, dq)
+
+
+@pytest.mark.parametrize("heel,loads", [({}, ()), ({"heel_pad": 0.005, "pad_stiffness": 2e4}, ()),
+                                        ({"heel_pad": 0.005, "heel_spring": 2.2e4}, ()),
+                                        ({}, (Load("chest", 30.0), Load("pelvis", 0.0, (20.0, 0.0, -50.0))))],
+                         ids=["rigid", "pad", "spring", "loads"])
+def test_closed_form_problem_derivatives_match_finite_differences(squat, heel, loads):
+    """Same (fitted) model, two ways: closed form from one evaluation vs a model evaluation per
+    coordinate. Forward differences (step 1e-6) are good to ≈ 1e-6 relative."""
+    m = Model(geometry="fitted", loads=loads)
+    s = Statics(m, **heel)
+    checked = 0
+    for seed in range(4):
+        q = _near(m, squat, seed)
+        st = m.evaluate(q)
+        r = s.solve(st)
+        if not r.feasible:
+            continue
+        a = s.problem_derivatives(q, r, st)
+        f = s.problem_derivatives(q, r, st, method="finite_differences")
+        assert a.dA_dense is None  # the closed form keeps ∂A/∂θ factored ...
+        for name in ("dA", "db", "dbound"):
+            x, y = getattr(a, name), getattr(f, name)
+            assert np.abs(x - y).max() <= 1e-4 * np.abs(y).max(), name
+        np.testing.assert_allclose(a.dA_x(), f.dA_x(), atol=1e-4 * np.abs(f.dA_x()).max())  # ... and contracts it
+        nu = f.multipliers()
+        np.testing.assert_allclose(a.nu_dA(nu), f.nu_dA(nu), atol=1e-4 * np.abs(f.nu_dA(nu)).max())
+        sa, sf = s.sensitivity(q, r, st, derivs=a), s.sensitivity(q, r, st, derivs=f)
+        assert np.abs(sa - sf).max() <= 1e-4 * np.abs(sf).max()
+        checked += 1
+    assert checked >= 2
+
+
+def test_closed_form_sensitivity_matches_central_differences_of_the_solve(fitted, squat):
+    s = Statics(fitted)
+    st = fitted.evaluate(squat)
+    r = s.solve(st)
+    dfd = s.sensitivity(squat, r, st)
+    assert s.problem_derivatives(squat, r, st).dA_dense is None  # the closed form was used
+    checked = 0
+    for c in range(3, fitted.n):
+        h = 1e-5
+        e = np.zeros(fitted.n)
+        e[c] = h
+        rp = s.solve(fitted.evaluate(fitted.integrate(squat, e)), r.contact_mask, warm=False)
+        rm = s.solve(fitted.evaluate(fitted.integrate(squat, -e)), r.contact_mask, warm=False)
+        if not (np.array_equal(rp.sense, r.sense) and np.array_equal(rm.sense, r.sense)):
+            continue
+        fd = (rp.forces - rm.forces) / (2 * h)
+        assert np.abs(fd - dfd[:, c]).max() <= 1e-3 * max(1.0, np.abs(fd).max()), fitted.coord_names[c]
+        checked += 1
+    assert checked >= 12
+
+
+def test_fitted_sensitivity_is_close_to_the_exact_paths(fitted, exact):
+    """∂f/∂θ with fitted paths against MuJoCo's exact paths (finite differences of the model)."""
+    out = []
+    for depth in (0.05, 0.1, 0.15):
+        q = exact.squat_posture(depth)
+        sf, se = Statics(fitted), Statics(exact)
+        rf, re = sf.solve(fitted.evaluate(q)), se.solve(exact.evaluate(q))
+        if not (rf.feasible and re.feasible and np.array_equal(rf.sense, re.sense)):
+            continue
+        a = sf.sensitivity(q, rf)
+        b = se.sensitivity(q, re)
+        # Column-wise relative error, judged on the joint coordinates the muscles act on.
+        cols = range(6, exact.n)
+        out += [np.linalg.norm(a[:, c] - b[:, c]) / np.linalg.norm(b[:, c]) for c in cols if np.linalg.norm(b[:, c]) > 1.0]
+    assert len(out) >= 10
+    assert np.median(out) <= FITTED_SENSITIVITY_MEDIAN
+    assert np.max(out) <= FITTED_SENSITIVITY_WORST
+
+
+FITTED_SENSITIVITY_MEDIAN = 0.05  # relative, per coordinate column of ∂f/∂θ
+FITTED_SENSITIVITY_WORST = 0.25

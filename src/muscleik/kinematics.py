@@ -129,7 +129,9 @@ class KinematicTerms:
         """(n, n): S[a, c] = ∂τ_g[a]/∂θ_c, gravity on the model's bodies plus the loads."""
         g = self.gravity
         # T[i, j] = g·(ω_i × V_j)
-        T = self.axes.T @ np.cross(self.V.T, g).T  # g·(ω_i × V_j) = ω_i·(V_j × g)
+        V = self.V
+        Vxg = np.stack([V[1] * g[2] - V[2] * g[1], V[2] * g[0] - V[0] * g[2], V[0] * g[1] - V[1] * g[0]])
+        T = self.axes.T @ Vxg  # g·(ω_i × V_j) = ω_i·(V_j × g)
         anc = self.anc
         # W[i, j] = ∂τ_j/∂q_i: T[i, j] when i is an ancestor-or-self of j, T[j, i] when j is a
         # strict ancestor of i, 0 for dofs on different branches.

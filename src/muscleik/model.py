@@ -30,6 +30,7 @@ import numpy as np
 
 from muscleik.kinematics import KinematicDerivatives, KinematicTerms, dof_ancestry, point_dofs
 from muscleik.muscles import MuscleParams, force_bounds
+from muscleik.paths import PathFit
 
 GRAVITY = 9.81
 DEFAULT_MODEL = "myolegs"
@@ -42,6 +43,8 @@ BUILTIN_MODELS = {
 # Trunk degrees of freedom, in the order they are reported; each positive direction is anatomical:
 # flexion = leaning forward, bending = toward the body's left, rotation = turning the chest left.
 TRUNK_MOTIONS = ("flexion", "bending", "rotation")
+GEOMETRIES = ("fitted", "exact")
+DEFAULT_GEOMETRY = "exact"
 SIDES = ("r", "l")
 SIDE_NAMES = {"r": "right", "l": "left"}
 
@@ -161,7 +164,7 @@ class Model:
 
     def __init__(self, path: str | Path | None = None, *, joint_limits: bool = True,
                  loads: Sequence[Load] = (), mjmodel: mujoco.MjModel | None = None,
-                 strength: float = 1.0):
+                 strength: float = 1.0, geometry: str = DEFAULT_GEOMETRY):
         if mjmodel is not None:
             self.m = mjmodel
             self.source = "custom"
@@ -183,7 +186,16 @@ class Model:
             self.source = str(p)
         if not (math.isfinite(strength) and strength > 0):
             raise ModelError(f"strength must be a positive factor, got {strength}")
+        if geometry not in GEOMETRIES:
+            raise ModelError(f"geometry {geometry!r}: choose one of {', '.join(GEOMETRIES)}")
+        # The path fit is keyed by the model as loaded (muscle strength does not change paths).
+        self._digest: str | None = None
+        self.path_fit: PathFit | None = None
+        self.path_fit_source = ""
         self.strength = strength
+        from muscleik.paths import model_hash
+
+        self._geometry_digest = model_hash(self.m)
         if strength != 1.0:
             self._scale_muscles(strength)
         self.d = mujoco.MjData(self.m)
@@ -199,6 +211,26 @@ class Model:
         self._jacr = np.zeros((3, self.m.nv))
         self._moment = np.zeros((self.m.nu, self.m.nv))
         self._nan_muscles = np.full(len(self.muscle_ids), np.nan)
+        self._geometry = "exact"
+        self.geometry = geometry
+
+    @property
+    def geometry(self) -> str:
+        """"fitted": muscle lengths, moment arms and their derivatives from the polynomial path
+        fit (muscleik.paths, cached on disk); "exact": MuJoCo's own path at every evaluation."""
+        return self._geometry
+
+    @geometry.setter
+    def geometry(self, value: str) -> None:
+        if value not in GEOMETRIES:
+            raise ModelError(f"geometry {value!r}: choose one of {', '.join(GEOMETRIES)}")
+        if value == "fitted" and self.path_fit is None:
+            from muscleik.paths import load_or_fit, model_hash
+
+            if self._digest is None:
+                self._digest = self._geometry_digest
+            self.path_fit, self.path_fit_source = load_or_fit(self, self._digest)
+        self._geometry = value
 
     # ------------------------------------------------------------------ setup
     def _setup_coordinates(self) -> None:
@@ -493,6 +525,22 @@ class Model:
             qpos[self._dep_adr] = self.m.qpos0[self._dep_adr] + c[:, 0] + x * (c[:, 1] + x * (c[:, 2] + x * (c[:, 3] + x * c[:, 4])))
         return qpos
 
+    def theta(self, q: np.ndarray) -> np.ndarray:
+        """(n,) independent coordinates of posture q, root entries 0 (what the path fit reads)."""
+        th = np.zeros(self.n)
+        th[self.n_root:] = q[self.nq_root:]
+        return th
+
+    def length_hessian(self, q: np.ndarray) -> np.ndarray:
+        """(m, n, n) ∂²L/∂θ² of every muscle-tendon length at q (fitted geometry; m per rad²).
+
+        ∂B/∂θ = −this (B[:, i] = −∂L_i/∂θ). The exact geometry has no closed form: use finite
+        differences of `evaluate` instead.
+        """
+        if self.path_fit is None or self._geometry != "fitted":
+            raise ModelError("length_hessian needs geometry='fitted'")
+        return self.path_fit.lengths(self.theta(q), hessian=True)[2]
+
     def coupling(self, q: np.ndarray) -> np.ndarray:
         """G = ∂q_full/∂θ (nv × n) at q."""
         G = self.G0.copy()
@@ -578,13 +626,17 @@ class Model:
         d.qpos[:] = qpos
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
-        mujoco.mj_tendon(m, d)
-        mujoco.mj_transmission(m, d)
         G = self.coupling(q)
-        mi = self.muscle_ids
-        length = d.actuator_length[mi].copy()
-        mujoco.mju_sparse2dense(self._moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
-        B = -(self._moment[mi] @ G).T
+        if self._geometry == "fitted":
+            length, dL = self.path_fit.lengths(self.theta(q))
+            B = -dL.T
+        else:
+            mujoco.mj_tendon(m, d)
+            mujoco.mj_transmission(m, d)
+            mi = self.muscle_ids
+            length = d.actuator_length[mi].copy()
+            mujoco.mju_sparse2dense(self._moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+            B = -(self._moment[mi] @ G).T
         if bounds:
             f_min, f_max, dmin, dmax = force_bounds(self.muscle, length)
         else:

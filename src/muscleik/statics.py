@@ -27,6 +27,7 @@ from typing import Sequence
 import daqp
 import mujoco
 import numpy as np
+import scipy.linalg
 
 from muscleik.model import GRAVITY, SIDE_NAMES, SIDES, Model, State
 
@@ -95,6 +96,10 @@ class ProblemDerivatives:
     differentiated coordinate c = coords[j]: dA[j] = ∂A/∂θ_c, db[j] = ∂b/∂θ_c, and dbound[j] =
     ∂(value of the active bound)/∂θ_c for the unknowns at a bound (0 for the free ones).
     Units: A in m (moment arms) or 1 (contact rows), b in N·m or N, bounds in N; per rad or m.
+
+    The closed-form path keeps ∂A/∂θ factored (the muscle lengths' Hessian and the contact
+    Jacobians' derivatives): `dA_x` and `nu_dA` contract it without building the dense
+    (coords × rows × nx) array, which `dA` builds on first use.
     """
 
     coords: list
@@ -105,9 +110,55 @@ class ProblemDerivatives:
     at_lower: np.ndarray  # (nx,) bool: ... at its lower bound
     n_muscles: int
     hessian: np.ndarray  # (nx,) diagonal of the QP's Hessian
-    dA: np.ndarray  # (len(coords), rows, nx)
     db: np.ndarray  # (len(coords), rows)
     dbound: np.ndarray  # (len(coords), nx)
+    dA_dense: np.ndarray | None = None  # (len(coords), rows, nx), or built from the factors:
+    length_hessian: np.ndarray | None = None  # (muscles, n, n) ∂²L/∂θ²: muscle block of dA[j] = −H[:, :, c]ᵀ
+    contact_dJ: np.ndarray | None = None  # (k', 3, n, len(coords)) of the points with pyramid columns
+    friction_basis: np.ndarray | None = None  # (3, 4) pyramid edges D
+
+    @property
+    def dA(self) -> np.ndarray:
+        """(len(coords), rows, nx) ∂A/∂θ_c."""
+        if self.dA_dense is None:
+            nc, nr, nx = len(self.coords), len(self.b), len(self.x)
+            n, nm = self.length_hessian.shape[1], self.n_muscles
+            dA = np.zeros((nc, nr, nx))
+            dA[:, :n, :nm] = -self.length_hessian[:, :, self.coords].transpose(2, 1, 0)
+            k = self.contact_dJ.shape[0]
+            if k:
+                blocks = self.contact_dJ.transpose(3, 2, 0, 1) @ self.friction_basis  # (nc, n, k', 4)
+                dA[:, :n, nm:nm + 4 * k] = blocks.reshape(nc, n, 4 * k)
+            self.dA_dense = dA
+        return self.dA_dense
+
+    def dA_x(self, v: np.ndarray | None = None) -> np.ndarray:
+        """(len(coords), rows): ∂A/∂θ_c · v for every coordinate (v defaults to the solution x)."""
+        v = self.x if v is None else v
+        if self.dA_dense is not None:
+            return self.dA_dense @ v
+        n, nm = self.length_hessian.shape[1], self.n_muscles
+        out = np.zeros((len(self.coords), len(self.b)))
+        Hv = (v[:nm] @ self.length_hessian.reshape(nm, n * n)).reshape(n, n)  # Σ_i v_i ∂²L_i
+        out[:, :n] = -Hv[:, self.coords].T
+        k = self.contact_dJ.shape[0]
+        if k:
+            F = v[nm:nm + 4 * k].reshape(k, 4) @ self.friction_basis.T  # (k', 3) point forces
+            out[:, :n] += np.tensordot(F, self.contact_dJ, axes=([0, 1], [0, 1])).T
+        return out
+
+    def nu_dA(self, nu: np.ndarray) -> np.ndarray:
+        """(len(coords), nx): νᵀ ∂A/∂θ_c for every coordinate (ν over the rows)."""
+        if self.dA_dense is not None:
+            return nu @ self.dA_dense
+        n, nm = self.length_hessian.shape[1], self.n_muscles
+        k = self.contact_dJ.shape[0]
+        out = np.zeros((len(self.coords), len(self.x)))
+        out[:, :nm] = -np.tensordot(nu[:n], self.length_hessian[:, :, self.coords], axes=(0, 1)).T
+        if k:
+            nJ = np.tensordot(nu[:n], self.contact_dJ, axes=(0, 2))  # (k', 3, nc)
+            out[:, nm:nm + 4 * k] = (nJ.transpose(2, 0, 1) @ self.friction_basis).reshape(-1, 4 * k)
+        return out
 
     def multipliers(self) -> np.ndarray:
         """Equality multipliers ν of the active rows, from stationarity on the free unknowns:
@@ -116,28 +167,42 @@ class ProblemDerivatives:
         return np.linalg.lstsq(self.A[:, free].T, -self.hessian[free] * self.x[free], rcond=None)[0]
 
     def solve_kkt(self, nu: np.ndarray | None = None) -> np.ndarray:
-        """∂x/∂θ (nx, len(coords)) by implicit differentiation of the KKT system, active set fixed."""
+        """∂x/∂θ (nx, len(coords)) by implicit differentiation of the KKT system, active set fixed.
+
+        With the diagonal Hessian the KKT matrix [[H_F, A_Fᵀ], [A_F, 0]] is solved through its
+        Schur complement S = A_F H_F⁻¹ A_Fᵀ (rows × rows, small), Cholesky-factored once for the
+        multipliers and every coordinate; a rank-deficient A_F falls back to a least-squares
+        solve of the whole KKT matrix.
+        """
         free = ~self.fixed
         fixed = self.fixed
-        if nu is None:
-            nu = self.multipliers()
         A, x, h = self.A, self.x, self.hessian
         nf, ne = int(free.sum()), A.shape[0]
         Af = A[:, free]
-        K = np.zeros((nf + ne, nf + ne))
-        K[:nf, :nf] = np.diag(h[free])
-        K[:nf, nf:] = Af.T
-        K[nf:, :nf] = Af
-        dA, dxX = self.dA, self.dbound[:, fixed]  # (nc, rows, nx), (nc, nfixed)
-        rhs = np.empty((nf + ne, len(self.coords)))
-        rhs[:nf] = -np.einsum("jrf,r->fj", dA[:, :, free], nu)
-        rhs[nf:] = (self.db - dA @ x - dxX @ A[:, fixed].T).T
+        hinv = 1.0 / h[free]
+        dxX = self.dbound[:, fixed]  # (nc, nfixed)
+        r2 = self.db - self.dA_x() - dxX @ A[:, fixed].T  # (nc, rows)
+        AfH = Af * hinv
+        S = AfH @ Af.T
         try:
-            sol = np.linalg.solve(K, rhs)
-        except np.linalg.LinAlgError:
-            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+            cho = scipy.linalg.cho_factor(S, check_finite=False)
+            if nu is None:
+                nu = -scipy.linalg.cho_solve(cho, Af @ x[free], check_finite=False)
+            r1 = -self.nu_dA(nu)[:, free]  # (nc, nf)
+            dnu = scipy.linalg.cho_solve(cho, (r1 @ AfH.T - r2).T, check_finite=False)  # (rows, nc)
+            dxf = (r1 - dnu.T @ Af) * hinv  # (nc, nf)
+        except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+            if nu is None:
+                nu = self.multipliers()
+            r1 = -self.nu_dA(nu)[:, free]
+            K = np.zeros((nf + ne, nf + ne))
+            K[:nf, :nf] = np.diag(h[free])
+            K[:nf, nf:] = Af.T
+            K[nf:, :nf] = Af
+            sol = np.linalg.lstsq(K, np.concatenate([r1.T, r2.T]), rcond=None)[0]
+            dxf = sol[:nf].T
         dx = np.zeros((len(x), len(self.coords)))
-        dx[free] = sol[:nf]
+        dx[free] = dxf.T
         dx[fixed] = dxX.T
         return dx
 
@@ -551,7 +616,8 @@ class Statics:
         return -(R.reshape(3, 3).T @ np.cross(st.total_mass * st.J_com.T, g).T)
 
     def problem_derivatives(self, q: np.ndarray, res: StaticsResult, st: State | None = None,
-                            coords: Sequence[int] | None = None, *, step: float = 1e-6) -> ProblemDerivatives:
+                            coords: Sequence[int] | None = None, *, step: float = 1e-6,
+                            method: str = "auto") -> ProblemDerivatives:
         """∂/∂θ of the active system of `res` at posture q (see `ProblemDerivatives`).
 
         The active system is the equality rows followed by the active inequality rows (heel-pad
@@ -560,7 +626,15 @@ class Statics:
         root rotations (contact model, legs independent) are in closed form. Root translations
         have zero derivative (nothing in the problem depends on them) and are skipped by
         default. The bounds' derivatives ∂f_bound/∂θ = f_bound'(L)·∂L/∂θ are analytic.
+
+        `method`: "analytic" (closed form, one evaluation: fitted paths and the contact ground
+        model), "finite_differences" (the above; works for every model and ground), or "auto"
+        (analytic where it applies).
         """
+        if method not in ("auto", "analytic", "finite_differences"):
+            raise ValueError(f"method {method!r}: choose auto, analytic or finite_differences")
+        if method == "analytic" and not self._analytic():
+            raise StaticsError("analytic derivatives need geometry='fitted' and the contact ground model")
         if not res.feasible:
             raise StaticsError("no derivatives at an infeasible posture: " + res.status)
         m = self.model
@@ -584,6 +658,8 @@ class Statics:
         if coords is None:
             coords = np.arange(3 if m.has_root else 0, m.n)
         coords = [int(c) for c in coords]
+        if method != "finite_differences" and self._analytic():
+            return self._analytic_derivatives(q, res, st, coords, mask, A, b, act, fixed, at_lower, nm)
         col = {c: j for j, c in enumerate(coords)}
         nc, nr = len(coords), A.shape[0]
         dA_out = np.zeros((nc, nr, nx))
@@ -631,8 +707,44 @@ class Statics:
                     db[3:6] = root_grav[:, c]
                     db_out[j] = db
         return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
-                                  n_muscles=nm, hessian=self._hessian(nx, nm, res.residual_weight), dA=dA_out, db=db_out,
-                                  dbound=dbound_out)
+                                  n_muscles=nm, hessian=self._hessian(nx, nm, res.residual_weight), db=db_out,
+                                  dbound=dbound_out, dA_dense=dA_out)
+
+    def _analytic(self) -> bool:
+        """Closed-form model derivatives apply: fitted paths and the contact ground model (the
+        prescribed ground force is a clipped lever rule, differentiated by finite differences)."""
+        return self.model.geometry == "fitted" and self.ground == "contact"
+
+    def _analytic_derivatives(self, q, res, st, coords, mask, A, b, act, fixed, at_lower, nm) -> ProblemDerivatives:
+        """`problem_derivatives` in closed form from one evaluation (see the class docstring of
+        ProblemDerivatives): ∂B/∂θ = −∂²L/∂θ² from the path fit, ∂J_c/∂θ and ∂τ_g/∂θ from the
+        chain formulas of muscleik.kinematics, bounds through f_bound'(L)·∂L/∂θ."""
+        m = self.model
+        n, nx, nr = m.n, A.shape[1], A.shape[0]
+        cs = np.asarray(coords, int)
+        nc = len(cs)
+        H = m.length_hessian(st.q)  # (nmus, n, n)
+        kd = st.kinematic_derivatives()
+        pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)
+        dJ = kd.dJ_contact[pts][..., cs]  # (k', 3, n, nc): the pyramid columns are J_iᵀ D
+        db = np.zeros((nc, nr))
+        db[:, :n] = -kd.dtau_gravity[:, cs].T
+        Jc = st.J_contact
+        if self.heel_spring > 0:
+            # b −= Σ_heels J_kᵀ F_k with F_k,z = k_s·max(0, pad − z_k)
+            F = self.heel_spring_forces(st)[:, 2]
+            on = self._is_heel & (st.contact_pos[:, 2] < self.heel_pad)
+            db[:, :n] -= np.einsum("k,kac->ca", F, kd.dJ_contact[:, 2][..., cs])
+            dF = -self.heel_spring * np.where(on[:, None], Jc[:, 2, cs], 0.0)  # (k, nc)
+            db[:, :n] -= (Jc[:, 2, :].T @ dF).T
+        if nr > n:  # active heel-pad capacity rows k·(pad − z), in the order `_ineq` makes them
+            heels = np.array([i for i in np.flatnonzero(mask) if self._is_heel[i]], int)[act]
+            db[:, n:] = -self.pad_stiffness * Jc[heels, 2][:, cs].T
+        dbound = np.zeros((nc, nx))
+        dbound[:, :nm] = np.where(at_lower[:nm], st.df_min_dL, st.df_max_dL) * -st.B[cs]
+        return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
+                                  n_muscles=nm, hessian=self._hessian(nx, nm, res.residual_weight), db=db, dbound=dbound,
+                                  length_hessian=H, contact_dJ=dJ, friction_basis=self.D)
 
     def sensitivity(self, q: np.ndarray, res: StaticsResult, st: State | None = None, *,
                     step: float = 1e-6, coords: np.ndarray | None = None, full: bool = False,

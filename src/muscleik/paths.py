@@ -1,0 +1,385 @@
+"""Muscle-tendon lengths as polynomials of the coordinates each muscle crosses, fitted to MuJoCo.
+
+The IK needs, at every step, the lengths L(θ), the moment arms B = −∂L/∂θ and their
+derivatives ∂B/∂θ = −∂²L/∂θ². MuJoCo computes L and B along the real path (sites, wrapping
+surfaces) but has no second derivatives; finite differences of the path cost one model pass
+per coordinate. Here each muscle's length is a polynomial in the independent coordinates it
+crosses (found from nonzero moment arms over sampled postures), fitted by least squares to
+MuJoCo's lengths *and* moment arms at postures sampled within the joint ranges — the approach
+of OpenSim's PolynomialPathFitter — so that L, B and ∂B/∂θ of all muscles come from a few
+vectorised array operations. Coordinates are the model's independent ones: the knee's
+dependent translations and patella follow the knee angle inside MuJoCo's own path.
+
+Muscles crossing the same coordinates share one monomial basis; every group's polynomial is
+evaluated at once (groups padded to the same number of coordinates and terms), so the cost does
+not grow with a Python loop over muscles. Accuracy is measured on postures not used in the fit
+and stored with the fit. A fit is cached on disk (see `load_or_fit`) keyed by a hash of the
+compiled model, the fit settings and the format version.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import sys
+import time
+from dataclasses import dataclass
+from itertools import combinations_with_replacement
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+FORMAT_VERSION = 1
+CACHE_ENV = "MUSCLEIK_CACHE_DIR"  # overrides the user cache directory
+CROSS_TOL = 1e-5  # m: a moment arm above this at any sample means the muscle crosses the coordinate
+DEFAULT_SAMPLES = 1500  # fit postures (each gives a length and one moment arm per coordinate)
+DEFAULT_HOLDOUT = 500  # postures kept out of the fit, for the reported accuracy
+MAX_DEGREE = 6
+# A group's degree is raised until its held-out RMS errors are below these (or MAX_DEGREE). They
+# are well below the accuracy asked of the fit because the IK's outcome near a heel-off hinges
+# on the calf muscles' passive forces, which follow the length error exponentially.
+LENGTH_TOL = 0.03e-3  # m
+MOMENT_ARM_TOL = 0.1e-3  # m
+UNLIMITED_RANGE = (-np.pi, np.pi)  # sampled range of a coordinate without joint limits
+
+
+class PathFitError(RuntimeError):
+    """A cached fit that cannot be used, or a model whose paths cannot be fitted."""
+
+
+def cache_dir() -> Path:
+    """Where fits are stored: $MUSCLEIK_CACHE_DIR, else the user's cache directory.
+
+    Written out (rather than a dependency) because it is three platform conventions.
+    """
+    env = os.environ.get(CACHE_ENV)
+    if env:
+        return Path(env)
+    if sys.platform == "darwin":
+        base = Path.home() / "Library" / "Caches"
+    elif os.name == "nt":
+        base = Path(os.environ.get("LOCALAPPDATA", Path.home() / "AppData" / "Local"))
+    else:
+        base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "muscleik" / "paths"
+
+
+def model_hash(m: mujoco.MjModel) -> str:
+    """SHA-256 of the compiled model (MuJoCo's binary format): changes when the file does."""
+    buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
+    mujoco.mj_saveModel(m, None, buf)
+    return hashlib.sha256(buf.tobytes()).hexdigest()
+
+
+def _monomials(d: int, degree: int) -> np.ndarray:
+    """(terms, d) exponents of all monomials of total degree ≤ `degree` in d variables."""
+    rows = [np.zeros(d, int)]
+    for k in range(1, degree + 1):
+        for combo in combinations_with_replacement(range(d), k):
+            e = np.zeros(d, int)
+            for v in combo:
+                e[v] += 1
+            rows.append(e)
+    return np.array(rows).reshape(-1, d)
+
+
+def _basis(x: np.ndarray, E: np.ndarray):
+    """Monomials x^E and their first derivatives at N points: (N, T), (N, T, d).
+
+    x: (N, d) normalised coordinates; E: (T, d) exponents.
+    """
+    N, d = x.shape
+    deg = int(E.max(initial=0))
+    P = x[:, :, None] ** np.arange(deg + 1)  # (N, d, p)
+    D = np.zeros_like(P)
+    D[:, :, 1:] = np.arange(1, deg + 1) * P[:, :, :-1]
+    cols = np.arange(d)
+    G0 = P[:, cols, E]  # (N, T, d)
+    G1 = D[:, cols, E]
+    phi = G0.prod(axis=2)
+    grad = np.empty((N, len(E), d))
+    for v in range(d):
+        others = np.delete(G0, v, axis=2).prod(axis=2)
+        grad[:, :, v] = G1[:, :, v] * others
+    return phi, grad
+
+
+@dataclass(frozen=True)
+class PathFit:
+    """Fitted muscle-tendon lengths. g = muscle groups (same crossed coordinates), padded to D
+    coordinates and T terms; coordinates are columns of the model's independent θ."""
+
+    key: str
+    n: int  # independent coordinates of the model
+    n_muscles: int
+    group_muscles: np.ndarray  # (g, Mg) muscle index, n_muscles for padding
+    group_coords: np.ndarray  # (g, D) θ column, n for padding
+    centre: np.ndarray  # (g, D) normalisation x̃ = (θ − centre) / half
+    half: np.ndarray  # (g, D)
+    exponents: np.ndarray  # (g, T, D)
+    coef: np.ndarray  # (g, Mg, T) (zero for padding)
+    degree: np.ndarray  # (g,)
+    # Held-out accuracy (m): RMS over muscles and postures, and the worst single error.
+    length_rms: float
+    length_max: float
+    moment_arm_rms: float
+    moment_arm_max: float
+    fit_seconds: float
+
+    def coords_of(self, muscle: int) -> list[int]:
+        g, r = np.argwhere(self.group_muscles == muscle)[0]
+        return [int(c) for c in self.group_coords[g] if c < self.n]
+
+    # ------------------------------------------------------------------ evaluation
+    def __post_init__(self):
+        # Groups of the same size (coordinates, degree) are evaluated together as one block, so
+        # that a 1-coordinate group is not padded to the terms of a 4-coordinate one. Within a
+        # block every term's value, first and second derivatives ("patterns") come from one
+        # gather of a table of x^e, e·x^(e−1), e(e−1)·x^(e−2) and one product; one matmul with
+        # the coefficients and one scatter finish it. The evaluation is bound by the number of
+        # numpy calls, not by arithmetic, hence this shape.
+        m, n = self.n_muscles, self.n
+        size_L, size_g = m + 1, (m + 1) * (n + 1)
+        dims = (self.group_coords < n).sum(axis=1)
+        blocks = []
+        for D, deg in sorted(set(zip(dims.tolist(), self.degree.tolist()))):
+            gi = np.flatnonzero((dims == D) & (self.degree == deg))
+            T = len(_monomials(D, deg)) if D else 1
+            E = self.exponents[gi, :T, :D]
+            mi = self.group_muscles[gi]
+            keep = (mi < m).any(axis=0)
+            mi = mi[:, keep]
+            gc = self.group_coords[gi, :D]
+            g, p = len(gi), max(deg, 0) + 1
+            # Patterns: value; ∂/∂x_v; ∂²/∂x_v∂x_w (v ≤ w). version[k, s] ∈ {0, 1, 2}.
+            pats = [()] + [(v,) for v in range(D)] + [(v, w) for v in range(D) for w in range(v, D)]
+            version = np.zeros((len(pats), max(D, 1)), int)
+            for k, pt in enumerate(pats):
+                for v in pt:
+                    version[k, v] += 1
+            version = version[:, :D]
+            gidx = np.arange(g)[:, None, None, None]
+            sidx = np.arange(D)[None, None, None, :]
+            gather = (((gidx * D + sidx) * p + E[:, :, None, :]) * 3 + version[None, None])
+            half = self.half[gi, :D]
+            scale = np.ones((g, len(pats)))
+            t1 = np.zeros((g, len(mi[0]), len(pats)), int)
+            t2 = np.zeros_like(t1)
+            for k, pt in enumerate(pats):
+                if len(pt) == 0:
+                    t1[:, :, k] = t2[:, :, k] = mi
+                elif len(pt) == 1:
+                    scale[:, k] = half[:, pt[0]]
+                    t1[:, :, k] = t2[:, :, k] = size_L + mi * (n + 1) + gc[:, pt[0], None].T.T
+                else:
+                    v, w = pt
+                    scale[:, k] = half[:, v] * half[:, w]
+                    cv, cw = gc[:, v][:, None], gc[:, w][:, None]
+                    t1[:, :, k] = size_L + size_g + (mi * (n + 1) + cv) * (n + 1) + cw
+                    t2[:, :, k] = size_L + size_g + (mi * (n + 1) + cw) * (n + 1) + cv
+            blocks.append(dict(D=D, T=T, p=p, K1=1 + D, coords=gc, centre=self.centre[gi, :D], half=half,
+                               coef=np.ascontiguousarray(self.coef[gi][:, keep, :T]),
+                               gather=np.ascontiguousarray(gather), gather1=np.ascontiguousarray(gather[:, :, : 1 + D]),
+                               inv_scale=1.0 / scale, t1=t1, t2=t2,
+                               k1=np.arange(1, p, dtype=float), k2=(np.arange(2, p) * np.arange(1, p - 1)).astype(float)))
+        object.__setattr__(self, "_blocks", blocks)
+        object.__setattr__(self, "_sizes", (size_L, size_g, (m + 1) * (n + 1) * (n + 1)))
+
+    def lengths(self, theta: np.ndarray, hessian: bool = False):
+        """L (m,), ∂L/∂θ (m, n) and, with `hessian`, ∂²L/∂θ² (m, n, n) at θ (independent
+        coordinates, root entries ignored). Metres, per rad (or per m for slides)."""
+        m, n = self.n_muscles, self.n
+        th = np.append(np.asarray(theta, float), 0.0)
+        sL, sg, sh = self._sizes
+        out = np.zeros(sL + sg + (sh if hessian else 0))
+        for b in self._blocks:
+            D, p = b["D"], b["p"]
+            x = (th[b["coords"]] - b["centre"]) / b["half"]  # (g, D)
+            tab = np.zeros(x.shape + (p, 3))
+            P = x[:, :, None] ** np.arange(p)
+            tab[:, :, :, 0] = P
+            if p > 1:
+                tab[:, :, 1:, 1] = b["k1"] * P[:, :, :-1]
+            if p > 2 and hessian:
+                tab[:, :, 2:, 2] = b["k2"] * P[:, :, :-2]
+            if hessian:
+                idx, K, t1, t2, sc = b["gather"], None, b["t1"], b["t2"], b["inv_scale"]
+            else:
+                K = b["K1"]
+                idx, t1, t2, sc = b["gather1"], b["t1"][:, :, :K], b["t2"][:, :, :K], b["inv_scale"][:, :K]
+            terms = tab.ravel()[idx].prod(axis=-1) if D else np.ones(idx.shape[:3])  # (g, T, K)
+            R = (b["coef"] @ terms) * sc[:, None, :]  # (g, Mg, K)
+            out[t1] = R
+            out[t2] = R
+        L = out[:m]
+        dL = out[sL: sL + sg].reshape(m + 1, n + 1)[:m, :n]
+        if not hessian:
+            return L, dL
+        return L, dL, out[sL + sg:].reshape(m + 1, n + 1, n + 1)[:m, :n, :n]
+
+    # ------------------------------------------------------------------ storage
+    def save(self, path: Path) -> None:
+        arrays = {k: np.asarray(getattr(self, k)) for k in self.__dataclass_fields__}
+        arrays["format_version"] = np.asarray(FORMAT_VERSION)
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        data = buf.getvalue()
+        digest = hashlib.sha256(data).hexdigest().encode()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_bytes(digest + b"\n" + data)
+        os.replace(tmp, path)  # atomic: a reader never sees half a file
+
+    @classmethod
+    def load(cls, path: Path, key: str) -> "PathFit":
+        """Read a cached fit; PathFitError if it is corrupt, of another format or another model."""
+        raw = path.read_bytes()
+        digest, _, data = raw.partition(b"\n")
+        if hashlib.sha256(data).hexdigest().encode() != digest:
+            raise PathFitError(f"{path}: checksum mismatch (corrupt file)")
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as z:
+                if int(z["format_version"]) != FORMAT_VERSION:
+                    raise PathFitError(f"{path}: format {int(z['format_version'])}, expected {FORMAT_VERSION}")
+                kw = {}
+                for k, f in cls.__dataclass_fields__.items():
+                    v = z[k]
+                    kw[k] = v.item() if v.ndim == 0 and f.type in ("str", "int", "float") else v
+        except PathFitError:
+            raise
+        except Exception as e:
+            raise PathFitError(f"{path}: unreadable ({e})") from None
+        fit = cls(**kw)
+        if fit.key != key:
+            raise PathFitError(f"{path}: fitted for another model or settings")
+        return fit
+
+
+# ---------------------------------------------------------------------- fitting
+def _sample(model, count: int, rng: np.random.Generator):
+    """Lengths (N, m) and moment arms (N, n, m) from MuJoCo at `count` postures drawn uniformly
+    within the joint ranges (root at the model's reference)."""
+    m, d = model.m, mujoco.MjData(model.m)
+    lo = np.where(m.jnt_limited[model.joint_ids], m.jnt_range[model.joint_ids, 0], UNLIMITED_RANGE[0])
+    hi = np.where(m.jnt_limited[model.joint_ids], m.jnt_range[model.joint_ids, 1], UNLIMITED_RANGE[1])
+    q = model.posture_from_angles({})
+    thetas = np.zeros((count, model.n))
+    L = np.zeros((count, len(model.muscle_ids)))
+    B = np.zeros((count, model.n, len(model.muscle_ids)))
+    moment = np.zeros((m.nu, m.nv))
+    mi = model.muscle_ids
+    for k in range(count):
+        q[model.nq_root:] = rng.uniform(lo, hi)
+        d.qpos[:] = model.full_qpos(q)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_tendon(m, d)
+        mujoco.mj_transmission(m, d)
+        mujoco.mju_sparse2dense(moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+        thetas[k, model.n_root:] = q[model.nq_root:]
+        L[k] = d.actuator_length[mi]
+        B[k] = -(moment[mi] @ model.coupling(q)).T
+    return thetas, L, B, lo, hi
+
+
+def fit_paths(model, *, samples: int = DEFAULT_SAMPLES, holdout: int = DEFAULT_HOLDOUT,
+              max_degree: int = MAX_DEGREE, seed: int = 0, key: str = "") -> PathFit:
+    """Fit every muscle of `model` (a `muscleik.model.Model`, exact geometry) to MuJoCo's paths."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    th, L, B, lo, hi = _sample(model, samples + holdout, rng)
+    tr, te = slice(0, samples), slice(samples, None)
+    nm, n, nr = L.shape[1], model.n, model.n_root
+    crossed = (np.abs(B) > CROSS_TOL).any(axis=0)  # (n, m)
+    groups: dict[tuple, list[int]] = {}
+    for i in range(nm):
+        groups.setdefault(tuple(np.flatnonzero(crossed[:, i])), []).append(i)
+    results = []
+    err_L, err_B = [], []
+    for coords, mus in groups.items():
+        coords = list(coords)
+        dd = len(coords)
+        j = np.array(coords) - nr
+        centre = 0.5 * (lo[j] + hi[j]) if dd else np.zeros(0)
+        half = 0.5 * (hi[j] - lo[j]) if dd else np.ones(0)
+        x = (th[:, coords] - centre) / half
+        yL = L[:, mus]  # (N, Mg)
+        yB = -B[:, coords][:, :, mus] * half[None, :, None]  # ∂L/∂x̃ (N, d, Mg)
+        best = None
+        for deg in range(1, max_degree + 1) if dd else [0]:
+            E = _monomials(dd, deg)
+            phi, grad = _basis(x, E)
+            # Rows: lengths, then ∂L/∂x̃ for each coordinate (both in m).
+            Atr = np.concatenate([phi[tr], grad[tr].transpose(0, 2, 1).reshape(-1, len(E))])
+            ytr = np.concatenate([yL[tr], yB[tr].reshape(-1, len(mus))])
+            if Atr.shape[0] < 2 * len(E):
+                break  # too few samples for this many terms
+            coef = np.linalg.lstsq(Atr, ytr, rcond=None)[0]  # (T, Mg)
+            eL = phi[te] @ coef - yL[te]
+            eB = (np.einsum("ntd,tm->ndm", grad[te], coef) - yB[te]) / half[None, :, None]
+            best = (deg, E, coef, eL, eB)
+            if np.sqrt(np.mean(eL ** 2)) <= LENGTH_TOL and (not dd or np.sqrt(np.mean(eB ** 2)) <= MOMENT_ARM_TOL):
+                break
+        if best is None:
+            raise PathFitError(f"too few samples to fit muscles crossing {len(coords)} coordinates")
+        deg, E, coef, eL, eB = best
+        results.append((coords, mus, centre, half, E, coef, deg))
+        err_L.append(eL.ravel())
+        err_B.append(eB.ravel())
+    g = len(results)
+    D = max(len(r[0]) for r in results)
+    T = max(len(r[4]) for r in results)
+    Mg = max(len(r[1]) for r in results)
+    gm = np.full((g, Mg), nm, int)
+    gc = np.full((g, D), n, int)
+    centre = np.zeros((g, D))
+    half = np.ones((g, D))
+    E = np.zeros((g, T, D), int)
+    coef = np.zeros((g, Mg, T))
+    degree = np.zeros(g, int)
+    for k, (coords, mus, c, h, Ek, ck, deg) in enumerate(results):
+        dd = len(coords)
+        gm[k, : len(mus)] = mus
+        gc[k, :dd] = coords
+        centre[k, :dd], half[k, :dd] = c, h
+        E[k, : len(Ek), :dd] = Ek
+        coef[k, : len(mus), : len(Ek)] = ck.T
+        degree[k] = deg
+    eL = np.concatenate(err_L)
+    eB = np.concatenate(err_B)
+    return PathFit(key=key, n=n, n_muscles=nm, group_muscles=gm, group_coords=gc, centre=centre, half=half,
+                   exponents=E, coef=coef, degree=degree,
+                   length_rms=float(np.sqrt(np.mean(eL ** 2))), length_max=float(np.abs(eL).max()),
+                   moment_arm_rms=float(np.sqrt(np.mean(eB ** 2))), moment_arm_max=float(np.abs(eB).max(initial=0.0)),
+                   fit_seconds=time.perf_counter() - t0)
+
+
+def fit_key(model_digest: str, samples: int, holdout: int, max_degree: int, seed: int) -> str:
+    tol = f"{LENGTH_TOL * 1e6:.0f}um{MOMENT_ARM_TOL * 1e6:.0f}um"
+    return f"v{FORMAT_VERSION}-{model_digest[:32]}-{samples}-{holdout}-{max_degree}-{seed}-{tol}"
+
+
+def load_or_fit(model, digest: str, *, samples: int = DEFAULT_SAMPLES, holdout: int = DEFAULT_HOLDOUT,
+                max_degree: int = MAX_DEGREE, seed: int = 0) -> tuple[PathFit, str]:
+    """The cached fit for this model (by `digest`, see `model_hash`), or a new one, saved.
+
+    A cached file that is corrupt, of another format or of another model is never used: it is
+    refitted and overwritten. Returns (fit, how) with how = "cache" | "fitted" | "refitted
+    (reason)".
+    """
+    key = fit_key(digest, samples, holdout, max_degree, seed)
+    path = cache_dir() / f"{key}.npz"
+    how = "fitted"
+    if path.exists():
+        try:
+            return PathFit.load(path, key), "cache"
+        except PathFitError as e:
+            how = f"refitted ({e})"
+    fit = fit_paths(model, samples=samples, holdout=holdout, max_degree=max_degree, seed=seed, key=key)
+    try:
+        fit.save(path)
+    except OSError:
+        pass  # a read-only cache only costs a refit next time
+    return fit, how
