@@ -338,3 +338,19 @@ def test_paper_results_need_the_acceptance_too():
     assert not paper_results(up, {**down, "com_ap_m": 0.095})["load_keeps_heels_down"]  # COM only 0.5 cm
     assert not paper_results(up, {**down, "pelvis_error_m": 0.05})["load_keeps_heels_down"]  # a stalled squat
     assert not paper_results({**up, "com_in_polygon_all_frames": False}, down)["heels_rise_unloaded"]
+
+
+def test_squat_loads_command_writes_both_runs_and_the_verdicts(tmp_path, capsys):
+    import json
+
+    from muscleik.cli import main
+
+    assert main(["experiment", "squat-loads", "--model", "myolegs_abdomen", "--depth", "0.02", "--load", "chest=20",
+                 "--no-compare", "--json", "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    runs = out["criteria"]["muscle"]["runs"]
+    assert set(runs) == {"0kg", "20kg"} and runs["20kg"]["load_kg"] == 20.0 and runs["0kg"]["load_kg"] == 0.0
+    paper = out["criteria"]["muscle"]["paper"]
+    assert paper["com_toward_heels_m"] == pytest.approx(runs["0kg"]["com_ap_m"] - runs["20kg"]["com_ap_m"])
+    assert not paper["heels_rise_unloaded"]  # 2 cm of squat: the heels stay down
+    assert ("postures" in out["outputs"]) or ("render_error" in out["outputs"])

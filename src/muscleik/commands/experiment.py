@@ -152,9 +152,9 @@ def _loads(args) -> int:
     pic = out_dir / "squat_loads_postures.png"
     err = render_loads(runs, pic)
     out["outputs"] = {"postures": str(pic)} if err is None else {"render_error": err}
-    (out_dir / "summary.json").write_text(json.dumps(out, indent=2))
+    (out_dir / "summary.json").write_text(dumps(out))
     if args.json:
-        print(json.dumps(out, indent=2))
+        print(dumps(out))
         return 0
     for crit, e in out["criteria"].items():
         for lab, s in e["runs"].items():
