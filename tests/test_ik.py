@@ -191,7 +191,9 @@ def test_state_is_explicit(model):
 
 
 def test_track_warm_start_equals_cold_solves(model):
-    cfg = IKConfig()
+    # Without the posture term: with it a solve stops while the relaxation still creeps (its
+    # end posture depends on the iteration count, not on warm-start data).
+    cfg = IKConfig(posture_weight=0.0)
     ik = IK(model, cfg)
     targets = [ik.pelvis0 + np.array([0, 0, -0.01 * k]) for k in (1, 2, 3)]
     warm = ik.track(targets)
@@ -329,3 +331,15 @@ def test_a_step_that_would_lift_the_toes_is_shortened_or_refused(model, monkeypa
     st = model.evaluate(q, bodies=("toes_r", "toes_l"))
     assert np.linalg.norm(st.body_pos["toes_r"] - ik.toes["r"][0]) <= 1e-3
     assert sr.status in (StepStatus.SHORTENED, StepStatus.REFUSED)
+
+
+def test_short_squat_cycle_comes_back_to_standing(model):
+    out = ex.run_squat_cycle(1, depth=0.20, step=0.02, config=IKConfig(), model=model)
+    c = out["cycles"][0]
+    assert c["bottom_heel_rise_m"] >= 0.01  # the heels rise on the way down (from 16 cm of pelvis drop)
+    assert c["end_heel_height_m"] <= 0.002  # and are back on the floor at the end
+    assert c["end_pelvis_error_m"] <= 0.002
+    assert c["end_joint_max_diff_rad"] <= np.radians(2.0)
+    # Without the posture term the greedy criterion leaves the heels up (what the term is for).
+    off = ex.run_squat_cycle(1, depth=0.20, step=0.02, config=IKConfig(posture_weight=0.0), model=model)
+    assert off["cycles"][0]["end_heel_height_m"] > 0.01

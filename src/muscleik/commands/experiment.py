@@ -10,9 +10,11 @@ from muscleik.strict_json import dumps
 
 def register(sub) -> None:
     p = sub.add_parser("experiment", help="the paper's Section 5 experiments (squat, loaded squat, pelvis forward)")
-    p.add_argument("name", choices=("squat", "pelvis-forward", "squat-matrix", "squat-loads"),
+    p.add_argument("name", choices=("squat", "pelvis-forward", "squat-matrix", "squat-loads", "squat-cycle"),
                    help="squat-loads: the squat at 0 and 40 kg (--load SEGMENT=KG sets the load) side by side, "
-                        "and whether the paper's two results hold")
+                        "and whether the paper's two results hold; squat-cycle: down the depth and back up "
+                        "--cycles times, and how the body ends up against its start posture")
+    p.add_argument("--cycles", type=int, default=3, help="squat-cycle: how many times down and back up")
     p.add_argument("--load", default=None, metavar="SEGMENT=KG", help="added mass, e.g. chest=40")
     p.add_argument("--depth", type=float, default=None, help="pelvis travel, m (default 0.28 squat, 0.10 forward)")
     p.add_argument("--step", type=float, default=0.01, help="pelvis travel per frame, m")
@@ -52,6 +54,8 @@ def cmd_experiment(args) -> int:
         return _matrix(args)
     if args.name == "squat-loads":
         return _loads(args)
+    if args.name == "squat-cycle":
+        return _cycle(args)
     try:
         load = Load.parse(args.load) if args.load else None
         cfg = IKConfig(criterion=args.criterion, ground=args.ground, weight=args.weight, pelvis=args.pelvis,
@@ -100,6 +104,38 @@ def _print(s: dict) -> None:
         mh = s["min_norm"]["heel_rise_m"]
         print(f"  min_norm beside it: heel rise {1000 * max(mh.values()):.1f} mm, COM {100 * s['min_norm']['com_ap_m']:.1f} cm")
     print(f"  outputs: {', '.join(str(v) for v in s['outputs'].values())}")
+
+
+def _config(args):
+    from muscleik.ik import IKConfig
+
+    return IKConfig(criterion=args.criterion, ground=args.ground, weight=args.weight, pelvis=args.pelvis,
+                    pelvis_orientation=args.pelvis_orientation, joint_limits=args.joint_limits == "on",
+                    lower_rows=args.lower_rows, heel_pad=args.heel_pad, heel_spring=args.heel_spring,
+                    contact_complementarity=args.complementarity == "on")
+
+
+def _cycle(args) -> int:
+    from muscleik import experiments as ex
+    from muscleik.model import ModelError
+
+    try:
+        out = ex.run_squat_cycle(args.cycles, depth=args.depth if args.depth is not None else 0.28, step=args.step,
+                                 config=_config(args), model=args.model, progress=_progress("squat-cycle"))
+    except (ModelError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / f"squat_cycle_{args.criterion}.json").write_text(dumps(out))
+    if args.json:
+        print(dumps(out))
+    else:
+        print(f"squat-cycle ({out['criterion']}, depth {100 * out['depth_m']:.0f} cm, {out['seconds']:.0f} s)")
+        for k, c in enumerate(out["cycles"], 1):
+            print(f"  cycle {k}: heels {1000 * c['bottom_heel_rise_m']:.1f} mm at the bottom, "
+                  f"{1000 * c['end_heel_height_m']:.1f} mm at the end; pelvis {1000 * c['end_pelvis_error_m']:.1f} mm "
+                  f"off; joints within {c['end_joint_max_diff_rad'] * 57.29578:.1f} deg of the start")
+    return 0
 
 
 def _matrix(args) -> int:

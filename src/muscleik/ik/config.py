@@ -49,6 +49,7 @@ ORDER_TOL = 1e-7  # solver units (m, rad, fraction of max force or body weight) 
 MET_TOL = {"m": 1e-3, "rad": 5e-3, "N": 1.0}  # a level whose residual is within this is met
 CONVERGED_STEP = 1e-3  # rad: `IK.solve` stops when the step is this small and every target is met
 STALLED_STEP = 1e-7  # rad: `IK.solve` stops when the step is this small whatever is met
+HEEL_DOWN_TRIGGER = 5e-4  # m: a solve ending this far from its pelvis target with a heel up tries the heels-down candidate
 HALVINGS = 4  # a step that breaks the hard levels on the nonlinear model is halved at most this often
 
 
@@ -80,8 +81,9 @@ class IKConfig:
     contact_complementarity: bool = True  # loaded foot points cannot lift within a step
     balance: str = "static"  # "static" | "dynamic"
     root_residual_weight: tuple[float, float] = (10.0, 10.0)  # N, N·m: residual scale in "dynamic" balance
-    posture_weight: float = 0.02  # relative to the criterion's mean curvature, per rad²
+    posture_weight: float = 0.3  # relative to the criterion's mean curvature (unit), per rad²
     effort_weight: float = 0.0  # relative: step along −∇E/E (the envelope-theorem effort gradient)
+    heel_down_candidate: bool = True  # `IK.solve` stuck with a heel up tries the heels down, kept if E is lower
 
     def __post_init__(self):
         checks = {"criterion": CRITERIA, "ground": ("contact", "prescribed"), "weight": ("newton", "normalised"),

@@ -10,13 +10,14 @@ from typing import Iterable
 
 import numpy as np
 
-from muscleik.ik.config import (CONVERGED_STEP, HALVINGS, HARD_TOL, MET_TOL, STALLED_STEP, IKConfig, Level)
+from muscleik.ik.config import (CONVERGED_STEP, HALVINGS, HARD_TOL, HEEL_DOWN_TRIGGER, MET_TOL, STALLED_STEP, IKConfig,
+                                Level)
 from muscleik.ik.configuration import Configuration, StepContext
 from muscleik.ik.criteria import Criterion
 from muscleik.ik.limits import (Floor, GroundPushes, JointLimitsAndTrustRegion, LoadedHeelsStay, MuscleCapacity,
                                 PassiveFloor, SupportPolygon, com_outside, joint_range)
 from muscleik.ik.solver import LexicographicSolver, StepResult, StepStatus, solve_step
-from muscleik.ik.tasks import BodyPosition, pose_tasks
+from muscleik.ik.tasks import BodyPosition, HeelsDown, pose_tasks
 from muscleik.model import SIDES, Model, State
 from muscleik.statics import Statics, StaticsResult
 
@@ -110,6 +111,7 @@ class IK:
         heels = np.array([model.m.body(c.body).name not in ("toes_r", "toes_l") for c in model.contacts], bool)
         self._limits = (JointLimitsAndTrustRegion(self.lower, self.upper), Floor(heels))
         self._floor_all = Floor()
+        self._heel_points = heels
         self.solver = LexicographicSolver()
         self.reset()
 
@@ -205,7 +207,7 @@ class IK:
         return StepContext(self.model, self.config, conf, res, dfdq, dxdq)
 
     # ------------------------------------------------------------------ one step
-    def step(self, target, sensitivity=None) -> tuple[np.ndarray, StepResult, StepContext]:
+    def step(self, target, sensitivity=None, extra: tuple = ()) -> tuple[np.ndarray, StepResult, StepContext]:
         """One step from the current posture toward a `Goal` or pelvis target (world, m). Does not
         move: returns the new posture (call `update` / `ik.q = q` to take it)."""
         goal = self.goal(target)
@@ -214,14 +216,14 @@ class IK:
         if goal.segments:
             self.configuration.need_bodies(tuple(goal.segments))
         ctx = self.context(goal, sensitivity)
-        tasks = self.tasks_for(goal)
+        tasks = self.tasks_for(goal) + list(extra)
         sr = solve_step(ctx, tasks + self.limits(ctx.dfdq is not None), self.criterion, self.solver)
         q, sr.state = self._checked(ctx, sr, tasks)
         return q, sr, ctx
 
-    def advance(self, target, sensitivity=None) -> StepResult:
+    def advance(self, target, sensitivity=None, extra: tuple = ()) -> StepResult:
         """`step` and take it (the checked state is reused for the next step)."""
-        q, sr, _ = self.step(target, sensitivity)
+        q, sr, _ = self.step(target, sensitivity, extra)
         self.configuration.update(q, sr.state)
         return sr
 
@@ -267,7 +269,14 @@ class IK:
 
     def solve(self, target, max_iter: int = 40, tol: float = 2e-4) -> IKState:
         """Iterate steps until the targets are reached or the steps stop. Never returns NaN; an
-        invalid target (NaN/inf) is refused without moving (`Outcome.INVALID_TARGET`)."""
+        invalid target (NaN/inf) is refused without moving (`Outcome.INVALID_TARGET`).
+
+        A solve that stops short of the pelvis target with a heel in the air (the corner a
+        greedy step cannot leave: the heel cannot come down without first moving the COM, which
+        the pelvis level forbids) tries one "heels down" candidate — the heels brought to the
+        floor as a task above the pelvis, then the goal again — and keeps it only if it ends no
+        farther from the pelvis target and with a lower static effort E = Σ(f/A)² (the muscles
+        decide, on the real contact set of each posture)."""
         goal = self.goal(target)
         conf = self.configuration
         if not goal.is_valid():
@@ -278,22 +287,11 @@ class IK:
         tasks = self.tasks_for(goal)
         pelvis = tasks[0]
         feet = [t for t in tasks if t.level == Level.FEET and t.unit == "m"]
-        times = []
-        it = 0
-        for it in range(1, max_iter + 1):
-            t0 = time.perf_counter()
-            sr = self.advance(goal)
-            times.append((time.perf_counter() - t0) * 1e3)
-            moved = float(np.abs(sr.dtheta).max())
-            st = conf.state
-            err = max([pelvis.error(st)] + [t.error(st) for t in feet])
-            if moved < STALLED_STEP:
-                break
-            if moved < CONVERGED_STEP and err < tol and (self.config.balance == "dynamic"
-                                                         or com_outside(st, conf.contact_mask) <= tol):
-                break
-        st = conf.state
+        it, times = self._iterate(goal, (), max_iter, tol)
         conf.set_statics_options(self.statics_options(goal))
+        if self.config.heel_down_candidate and pelvis.error(conf.state) > max(tol, HEEL_DOWN_TRIGGER):
+            it, times = self._heels_down_candidate(goal, pelvis, max_iter, tol, it, times)
+        st = conf.state
         res = conf.statics_result()
         resid = self.residuals(goal)
         outcome = Outcome.MET if all(v <= MET_TOL[u] or lv > Level.PELVIS for lv, v, u in resid.values()) else Outcome.UNMET
@@ -301,6 +299,51 @@ class IK:
             outcome = Outcome.UNMET
         return IKState(conf.q.copy(), outcome, it, pelvis.error(st), max(t.error(st) for t in feet), res, st, times,
                        resid)
+
+    def _iterate(self, goal: Goal, extra: tuple, max_iter: int, tol: float, until=None) -> tuple[int, list]:
+        conf = self.configuration
+        tasks = self.tasks_for(goal)
+        pelvis = tasks[0]
+        feet = [t for t in tasks if t.level == Level.FEET and t.unit == "m"]
+        times = []
+        it = 0
+        for it in range(1, max_iter + 1):
+            t0 = time.perf_counter()
+            sr = self.advance(goal, extra=extra)
+            times.append((time.perf_counter() - t0) * 1e3)
+            moved = float(np.abs(sr.dtheta).max())
+            st = conf.state
+            if until is not None:
+                if until(st) or moved < STALLED_STEP:
+                    break
+                continue
+            err = max([pelvis.error(st)] + [t.error(st) for t in feet])
+            if moved < STALLED_STEP:
+                break
+            if moved < CONVERGED_STEP and err < tol and (self.config.balance == "dynamic"
+                                                         or com_outside(st, conf.contact_mask) <= tol):
+                break
+        return it, times
+
+    def _heels_down_candidate(self, goal, pelvis, max_iter, tol, it, times):
+        conf = self.configuration
+        z = conf.state.contact_pos[:, 2]
+        heel = self._heel_points
+        if not (z[heel] > self.config.contact_tol).any():
+            return it, times
+        keep_q, keep_state = conf.q.copy(), conf.state
+        keep_err = pelvis.error(keep_state)
+        keep_res = conf.statics_result()
+        down = HeelsDown(heel)
+        n1, t1 = self._iterate(goal, (down,), max_iter, tol,
+                               until=lambda st: (st.contact_pos[heel, 2] <= self.config.contact_tol).all())
+        n2, t2 = self._iterate(goal, (), max_iter, tol)
+        res = conf.statics_result()
+        better = (pelvis.error(conf.state) <= keep_err + MET_TOL["m"] * 0.1 and res.feasible
+                  and (not keep_res.feasible or res.cost < keep_res.cost))
+        if not better:
+            conf.update(keep_q, keep_state)
+        return it + n1 + n2, times + t1 + t2
 
     def _drift(self, st: State) -> float:
         return max(float(np.linalg.norm(st.body_pos[f"toes_{s}"] - self.toes[s][0])) for s in SIDES)

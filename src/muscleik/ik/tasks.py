@@ -90,3 +90,22 @@ def pose_tasks(body: str, pos: np.ndarray, mat: np.ndarray | None, level: Level,
     if mat is not None:
         out.append(BodyOrientation(body, np.asarray(mat, float), level, f"{label} orientation"))
     return out
+
+
+@dataclass(frozen=True)
+class HeelsDown:
+    """The heel points brought to the floor (z → 0, at most `max_pelvis_step` per step): the
+    task of the heels-down candidate of `IK.solve`, above the pelvis and below balance."""
+
+    points: np.ndarray  # bool (k,): the heel points
+    level: Level = Level.FORCES
+    name: str = "heels down"
+    unit: str = "m"
+
+    def rows(self, ctx: StepContext) -> Rows:
+        z = ctx.st.contact_pos[self.points, 2]
+        e = -np.minimum(np.maximum(z, 0.0), ctx.config.max_pelvis_step)
+        return Rows(self.level, self.name, ctx.st.J_contact[self.points, 2, :], e, e, "m")
+
+    def residual_at(self, conf) -> float:
+        return float(np.maximum(conf.state.contact_pos[self.points, 2], 0.0).max())
