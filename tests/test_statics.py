@@ -241,3 +241,31 @@ def test_fitted_sensitivity_is_close_to_the_exact_paths(fitted, exact):
 
 FITTED_SENSITIVITY_MEDIAN = 0.05  # relative, per coordinate column of ∂f/∂θ
 FITTED_SENSITIVITY_WORST = 0.25
+
+
+@pytest.mark.parametrize("ground,heel,pose", [("contact", {}, "stand"), ("contact", {}, "squat"),
+                                              ("prescribed", {}, "stand"), ("prescribed", {}, "squat"),
+                                              ("contact", {"heel_pad": 0.005, "pad_stiffness": 2e4}, "squat")])
+def test_effort_gradient_matches_central_differences_of_the_cost(model, stand, squat, ground, heel, pose):
+    q = stand if pose == "stand" else squat
+    s = Statics(model, ground, **heel)
+    st = model.evaluate(q)
+    r = s.solve(st)
+    assert r.feasible
+    g = s.effort_gradient(q, r, st)
+    # The same derivatives reused (as the IK step does) give the same gradient.
+    np.testing.assert_allclose(s.effort_gradient(q, r, st, derivs=s.problem_derivatives(q, r, st)), g)
+    checked = 0
+    for c in range(3, model.n):
+        h = 1e-5
+        e = np.zeros(model.n)
+        e[c] = h
+        rp = s.solve(model.evaluate(model.integrate(q, e)), r.contact_mask, warm=False)
+        rm = s.solve(model.evaluate(model.integrate(q, -e)), r.contact_mask, warm=False)
+        if not (np.array_equal(rp.sense, r.sense) and np.array_equal(rm.sense, r.sense)):
+            continue  # active set changed: E is not differentiable there
+        fd = (rp.cost - rm.cost) / (2 * h)
+        assert fd == pytest.approx(g[c], rel=2e-3, abs=1e-4 * max(1.0, abs(r.cost))), model.coord_names[c]
+        checked += 1
+    assert checked >= 12
+    assert np.abs(g[:3]).max() == 0  # root translations change nothing

@@ -746,6 +746,31 @@ class Statics:
                                   n_muscles=nm, hessian=self._hessian(nx, nm, res.residual_weight), db=db, dbound=dbound,
                                   length_hessian=H, contact_dJ=dJ, friction_basis=self.D)
 
+    def effort_gradient(self, q: np.ndarray, res: StaticsResult, st: State | None = None,
+                        derivs: ProblemDerivatives | None = None) -> np.ndarray:
+        """∂E/∂θ (n,) of the static-optimisation cost E(θ) = res.cost = ½ Σ h_i x_i² at posture q,
+        contact set and active set fixed (per rad or m).
+
+        Envelope theorem: with the Lagrangian L = E + νᵀ(A x − b) + μᵀ(x_F − bound_F(θ)) of the
+        active system, dE/dθ_c = ∂L/∂θ_c = νᵀ(∂A/∂θ_c x − ∂b/∂θ_c) − μᵀ ∂bound_F/∂θ_c, and
+        stationarity on the unknowns at a bound gives μ = −(H x + Aᵀν)_F. No second solve: the
+        multipliers and `problem_derivatives` (pass `derivs` to reuse the ones the IK step
+        computed for ∂f/∂θ) are all it needs.
+        """
+        if not res.feasible:
+            raise StaticsError("no effort gradient at an infeasible posture: " + res.status)
+        if derivs is None:
+            derivs = self.problem_derivatives(q, res, st)
+        nu = derivs.multipliers()
+        g = (derivs.dA_x() - derivs.db) @ nu
+        fixed = derivs.fixed
+        if fixed.any():
+            mu = -(derivs.hessian * derivs.x + derivs.A.T @ nu)[fixed]
+            g -= derivs.dbound[:, fixed] @ mu
+        out = np.zeros(self.model.n)
+        out[derivs.coords] = g
+        return out
+
     def sensitivity(self, q: np.ndarray, res: StaticsResult, st: State | None = None, *,
                     step: float = 1e-6, coords: np.ndarray | None = None, full: bool = False,
                     derivs: ProblemDerivatives | None = None):

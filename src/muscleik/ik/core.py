@@ -15,7 +15,7 @@ from muscleik.ik.config import (CONVERGED_STEP, HALVINGS, HARD_TOL, HEEL_DOWN_TR
 from muscleik.ik.configuration import Configuration, StepContext
 from muscleik.ik.criteria import Criterion
 from muscleik.ik.limits import (Floor, GroundPushes, JointLimitsAndTrustRegion, LoadedHeelsStay, MuscleCapacity,
-                                PassiveFloor, SupportPolygon, com_outside, joint_range)
+                                PassiveFloor, SupportPolygon, com_outside, heel_points, joint_range)
 from muscleik.ik.solver import LexicographicSolver, StepResult, StepStatus, solve_step
 from muscleik.ik.tasks import BodyPosition, HeelsDown, pose_tasks
 from muscleik.model import SIDES, Model, State
@@ -112,6 +112,7 @@ class IK:
         self._limits = (JointLimitsAndTrustRegion(self.lower, self.upper), Floor(heels))
         self._floor_all = Floor()
         self._heel_points = heels
+        self._heel_kind = heel_points(model)
         self.solver = LexicographicSolver()
         self.reset()
 
@@ -170,11 +171,11 @@ class IK:
         cfg = self.config
         out = list(self._limits)
         if cfg.balance == "static":
-            out.append(SupportPolygon())
+            out.append(SupportPolygon(self._heel_kind))
         if cfg.criterion == "muscle" and statics_feasible:
             if cfg.contact_complementarity:
-                out.append(LoadedHeelsStay())
-            out += [MuscleCapacity(), GroundPushes()]
+                out.append(LoadedHeelsStay(self._heel_kind))
+            out += [MuscleCapacity(), GroundPushes(self._heel_kind)]
             if cfg.lower_rows == "hard":
                 out.append(PassiveFloor())
         return out
@@ -195,16 +196,21 @@ class IK:
         """What the step's objects see at the current posture. `sensitivity(statics, conf, res)`
         -> (∂f/∂θ, ∂x/∂θ) replaces the exact computation (the loop solver's reuse policy)."""
         conf = self.configuration
-        res = dfdq = dxdq = None
+        res = dfdq = dxdq = grad = None
         if self.config.criterion == "muscle":
             conf.set_statics_options(self.statics_options(goal or Goal(self.pelvis0)))
             res = conf.statics_result()
             if res.feasible:
+                # The model derivatives are computed once for ∂f/∂θ and ∇E (interface A).
+                derivs = None
                 if sensitivity is None:
-                    dfdq, dxdq = self.statics.sensitivity(conf.q, res, conf.state, full=True)
+                    derivs = self.statics.problem_derivatives(conf.q, res, conf.state)
+                    dfdq, dxdq = self.statics.sensitivity(conf.q, res, conf.state, full=True, derivs=derivs)
                 else:
                     dfdq, dxdq = sensitivity(self.statics, conf, res)
-        return StepContext(self.model, self.config, conf, res, dfdq, dxdq)
+                if self.config.effort_weight > 0:
+                    grad = self.statics.effort_gradient(conf.q, res, conf.state, derivs=derivs)
+        return StepContext(self.model, self.config, conf, res, dfdq, dxdq, grad)
 
     # ------------------------------------------------------------------ one step
     def step(self, target, sensitivity=None, extra: tuple = ()) -> tuple[np.ndarray, StepResult, StepContext]:

@@ -58,12 +58,16 @@ class JointLimitsAndTrustRegion:
         return float(max(0.0, (self.lower[j] - qj).max(initial=0.0), (qj - self.upper[j]).max(initial=0.0)))
 
 
+def heel_points(model: Model) -> np.ndarray:
+    """(k,) bool: which contact points are heel points."""
+    return np.array([c.kind == "heel" for c in model.contacts], bool)
+
+
 def _floor(ctx_model: Model, config) -> np.ndarray:
     """Lowest allowed height (m) of every foot point: 0, or −pad for heels on a spring pad."""
     floor = np.zeros(len(ctx_model.contacts))
     if config.heel_spring > 0:
-        heel = np.array([c.kind == "heel" for c in ctx_model.contacts])
-        floor[heel] = -config.heel_pad
+        floor[heel_points(ctx_model)] = -config.heel_pad
     return floor
 
 
@@ -98,6 +102,7 @@ class LoadedHeelsStay:
     statics (normal force > `LOADED_FORCE`) cannot leave the floor in this step; it may rise
     once the statics no longer loads it. Option `contact_complementarity`."""
 
+    heels: np.ndarray  # (k,) bool: the heel points (`heel_points`)
     level: Level = Level.CONTACT
     name: str = "loaded heels stay"
     unit: str = "m"
@@ -106,8 +111,7 @@ class LoadedHeelsStay:
         n = ctx.model.n
         if ctx.statics is None or not ctx.statics.feasible:
             return Rows.empty(self.level, self.name, n, "m")
-        heel = np.array([c.kind == "heel" for c in ctx.model.contacts])
-        loaded = heel & (ctx.statics.contact_forces[:, 2] > LOADED_FORCE)
+        loaded = self.heels & (ctx.statics.contact_forces[:, 2] > LOADED_FORCE)
         k = int(loaded.sum())
         return Rows(self.level, self.name, ctx.st.J_contact[loaded, 2, :], np.full(k, -np.inf),
                     np.full(k, FLOOR_SLACK), "m")
@@ -141,6 +145,7 @@ class SupportPolygon:
     """Ground projection of the COM inside the convex hull of the points in contact, with
     `polygon_margin` (eq. 24). Static balance only."""
 
+    heels: np.ndarray  # (k,) bool: the heel points (`heel_points`)
     level: Level = Level.BALANCE
     name: str = "COM over the support polygon"
     unit: str = "m"
@@ -157,7 +162,7 @@ class SupportPolygon:
         # The polygon is that of the contacts at the start of the step: a heel that leaves the
         # floor in the step shrinks it. So the heels in contact may leave only where the COM
         # is already over the other contacts (within the margin); otherwise they stay down.
-        heel = mask & np.array([c.kind == "heel" for c in ctx.model.contacts])
+        heel = mask & self.heels
         if heel.any() and _depth_inside(st, mask & ~heel) < ctx.config.polygon_margin:
             G.append(st.J_contact[heel, 2, :])
             hi = np.concatenate([hi, np.full(int(heel.sum()), FLOOR_SLACK)])
@@ -226,6 +231,7 @@ class GroundPushes:
     counterpart of the muscle rows), scaled by the body weight. Keeps a step from leading into a
     posture whose statics needs the floor to pull."""
 
+    heels: np.ndarray  # (k,) bool: the heel points (`heel_points`)
     level: Level = Level.FORCES
     name: str = "ground pushes only"
     unit: str = "N"
@@ -236,7 +242,7 @@ class GroundPushes:
         nm = len(ctx.model.muscle_names)
         pts = ctx.statics.contact_mask.copy()
         if ctx.config.heel_spring > 0:  # spring heels are not force unknowns
-            pts &= np.array([c.kind != "heel" for c in ctx.model.contacts])
+            pts &= ~self.heels
         nb = 4 * int(pts.sum())  # the pyramid weights follow the muscles; any other unknowns after them
         beta = ctx.statics.x[nm:nm + nb]
         dbeta = ctx.dxdq[nm:nm + nb]
