@@ -691,14 +691,16 @@ def test_cli_run_udp_0_prints_the_bound_port_and_json_is_strict(any_ik, capsys):
 def test_cli_run_quarter_speed_trajectory_is_slower(tmp_path, any_ik, capsys):
     from muscleik.cli import main
 
-    traj = _squat_file(tmp_path)  # 1.5 s long
-    stamps = {}
+    traj = tmp_path / "short.yaml"  # 0.4 s long: at a quarter speed 1.6 s
+    traj.write_text(yaml.safe_dump({"interpolation": "linear", "keyframes": [
+        {"t": 0, "pelvis": [0, 0, 0]}, {"t": 0.4, "pelvis": [0, 0, -0.02]}]}))
+    played = {}
     for speed in ("1", "0.25"):
         rec = tmp_path / f"run{speed}.csv"
         assert main(["run", "dynamixel_leg", "--sim", "--input", f"trajectory:{traj}", "--speed", speed,
                      "--record", str(rec), "--json"]) == 0
         stats = json.loads(capsys.readouterr().out)
         _, rows = read_record(rec)
-        stamps[speed] = float(rows[-1][0]) - stats["tracking_started_s"]
-    assert stamps["1"] == pytest.approx(1.5, abs=0.1)
-    assert stamps["0.25"] == pytest.approx(6.0, abs=0.3)
+        played[speed] = float(rows[-1][0]) - stats["tracking_started_s"]
+    assert played["1"] == pytest.approx(0.4, abs=0.06)
+    assert played["0.25"] == pytest.approx(1.6, abs=0.1)
