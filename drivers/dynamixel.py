@@ -112,6 +112,7 @@ class DynamixelBus(Bus):
     """
 
     name = "dynamixel"
+    port_class = _Port  # the SDK port; a test or a campaign may put a virtual one here
 
     def __init__(self, actuators: Sequence[ActuatorSpec], port: str, baud: int = 4_000_000, protocol: float = 2.0,
                  timeout_ms: float | None = None, fast_sync_read: bool = True, signal_handlers: bool = True,
@@ -169,7 +170,7 @@ class DynamixelBus(Bus):
         """Open the port, check every configured servo answers with a known model, map state registers."""
         if self._port is not None:
             return
-        port = _Port(self.port_name, self.timeout_ms)
+        port = self.port_class(self.port_name, self.timeout_ms)
         try:
             ok = port.openPort() and port.setBaudRate(self.baud)
         except Exception as e:  # pyserial raises SerialException/OSError for a missing device
@@ -412,7 +413,13 @@ class DynamixelBus(Bus):
         (the state read is attached as `.state`), unless `raise_on_hardware_error` is False.
         """
         port = self._require_open()
-        result = self._gsr.fastSyncRead() if self._fast else self._gsr.txRxPacket()
+        try:
+            result = self._gsr.fastSyncRead() if self._fast else self._gsr.txRxPacket()
+        except (IndexError, ValueError, KeyError):
+            # The SDK's fast-sync-read parser indexes into the reply as laid out for the IDs it
+            # asked for: a packet of another shape (CRC valid, e.g. a status from a wrong ID)
+            # raises there. Found by `muscleik soak --fuzz`; it is a corrupt reply, not a crash.
+            result = COMM_RX_CORRUPT
         stamp = time.monotonic()
         if result != COMM_SUCCESS:
             port.is_using = False
@@ -448,12 +455,16 @@ class DynamixelBus(Bus):
             raise e
         return state
 
+    def _settle(self, seconds: float) -> None:
+        """Let the line go quiet (a campaign on a virtual port advances its own clock instead)."""
+        time.sleep(seconds)
+
     def _diagnose(self, result: int) -> None:
         """After a failed group read, ask each servo alone and raise the error of the first that fails."""
         failures: list[BusError] = []
         # The rest of the failed group reply may still be arriving: let the line go quiet and
         # drop what is buffered, or a late byte would be read as the next servo's answer.
-        time.sleep(0.003)
+        self._settle(0.003)
         self._port.clearPort()
         for aid in self.ids:
             self._port.clearPort()

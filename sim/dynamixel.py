@@ -46,6 +46,7 @@ from muscleik.sim import dxl_protocol as P
 # Read-only addresses outside the named fields (any write there is an access error).
 _READ_ONLY_RANGES = [(0, 7), (69, 71), (120, 148)]
 _VALID_OPERATING_MODES = {0, 1, 3, 4, 5, 16}
+SIM_TIMEOUT_MS = 100.0  # the driver's reply timeout on the twin (see DynamixelTwin.bus_params)
 
 
 @dataclass
@@ -504,7 +505,9 @@ class Emulator:
         bad = False
         crc = P.crc16(raw)
         for k, (s, err, data) in enumerate(blocks):
-            block = bytes([s.status_error(err), s.id]) + data
+            w = self._active(now, s.id, "wrong-id")
+            reported = int(w.params.get("as", (s.id + 100) % 253)) if w else s.id
+            block = bytes([s.status_error(err), reported]) + data
             raw += block
             crc = P.crc16(block, crc)  # running CRC of the packet so far
             bad = bad or self._active(now, s.id, "bad-crc") is not None
@@ -663,7 +666,10 @@ class DynamixelTwin:
     def bus_params(self) -> dict:
         if self.port is None:
             raise RuntimeError("twin not started")
-        return {"port": self.port, "baud": self.baud}
+        # The emulator is another process on a loaded machine: a reply may wait for a time slice.
+        # 100 ms instead of the SDK's 34 ms keeps a busy machine from looking like a dead servo
+        # (the CAN twin does the same with 50 ms); a real rig's config sets its own.
+        return {"port": self.port, "baud": self.baud, "timeout_ms": SIM_TIMEOUT_MS}
 
     def start(self) -> "DynamixelTwin":
         if self.port is not None:

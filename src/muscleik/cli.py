@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "muscleik.commands.rig",  # run, calibrate
     "muscleik.commands.bus",  # scan, sim-bus
     "muscleik.commands.retarget",  # retarget (and the mocap: input)
+    "muscleik.commands.soak",  # soak
 ]
 
 
