@@ -666,10 +666,15 @@ class DynamixelTwin:
     def bus_params(self) -> dict:
         if self.port is None:
             raise RuntimeError("twin not started")
-        # The emulator is another process on a loaded machine: a reply may wait for a time slice.
-        # 100 ms instead of the SDK's 34 ms keeps a busy machine from looking like a dead servo
-        # (the CAN twin does the same with 50 ms); a real rig's config sets its own.
-        return {"port": self.port, "baud": self.baud, "timeout_ms": SIM_TIMEOUT_MS}
+        return {"port": self.port, "baud": self.baud}
+
+    @property
+    def loop_params(self) -> dict:
+        """Driver settings for a control loop on the twin, on top of the rig's and below
+        `bus_params`: the emulator is another process on a possibly loaded machine, where a reply
+        may wait for a time slice; 100 ms instead of the SDK's 34 ms keeps a busy machine from
+        looking like a dead servo (the CAN twin's default reply timeout is 50 ms likewise)."""
+        return {"timeout_ms": SIM_TIMEOUT_MS}
 
     def start(self) -> "DynamixelTwin":
         if self.port is not None:

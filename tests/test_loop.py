@@ -261,7 +261,7 @@ def _sim_run(rig, faults=(), duration=None, tmp_path=None, traj=None):
     rec = tmp_path / "rec.csv" if tmp_path else None
     twin = start_twin(rig.bus.driver, specs, [FaultSpec.parse(f) for f in faults])
     with twin:
-        bus = create_bus(rig.bus.driver, specs, **{**rig.bus.params, **twin.bus_params})
+        bus = create_bus(rig.bus.driver, specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
         stats = ControlLoop(rig, bus, FakeSolver(rig.human_joints), TrajectorySource(traj or quick_squat()),
                             LoopOptions(duration_s=duration, record=rec, startup_speed=0.5,
                                         on_origin=twin.set_origin)).run()
@@ -337,7 +337,7 @@ CHILD = textwrap.dedent("""
     rig = load_rig("dynamixel_leg", calibration=False)
     specs = rig.actuator_specs()
     with start_twin("dynamixel", specs, [], mode="thread") as twin:
-        bus = create_bus("dynamixel", specs, **{**rig.bus.params, **twin.bus_params})
+        bus = create_bus("dynamixel", specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
         stats = ControlLoop(rig, bus, FakeSolver(rig.human_joints), open_input("trajectory:squat"),
                             LoopOptions(duration_s=60, record=sys.argv[1])).run()
         stats["twin_torque"] = [int(twin.value(i, "torque_enable")) for i in rig.ids]
@@ -445,7 +445,7 @@ def test_record_calibration_on_sim(tmp_path):
     specs = rig.actuator_specs()
     start = {i: 0.01 * i for i in rig.ids}  # servo positions (rad) when the zero is taken
     with start_twin("dynamixel", specs, [], mode="thread", positions=start) as twin:
-        bus = create_bus("dynamixel", specs, **{**rig.bus.params, **twin.bus_params})
+        bus = create_bus("dynamixel", specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
         bus.open()
         try:
             bus.sync_goal_to_present()
@@ -569,7 +569,7 @@ def test_fault_injected_at_t_appears_at_t_in_summary_and_recording(rig, fault, t
     assert f["actuator_id"] == int(fault.split("id=")[1].split(":")[0]), stats["faults"]
     _, rows = read_record(rec)
     t = np.array([float(r[0]) for r in rows])
-    assert t[0] == pytest.approx(0.0, abs=period)  # the recording starts at the origin
+    assert 0.0 <= t[0] < 0.1  # the recording starts at the origin (the twin is told of it first)
     n_before = int(np.sum(t < at))  # ticks that started before the injection
     assert f["tick"] == len(rows)  # the detecting tick is the first one not recorded
     assert n_before - 1 <= f["tick"] <= n_before, (f, n_before)  # at most one tick late

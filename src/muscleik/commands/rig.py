@@ -53,7 +53,7 @@ def open_bus_and_twin(rig: RigConfig, sim: bool, faults: list[str] = ()) -> Iter
 
     parsed = [FaultSpec.parse(f) for f in faults]
     with start_twin(rig.bus.driver, specs, parsed) as twin:
-        yield create_bus(rig.bus.driver, specs, **{**rig.bus.params, **twin.bus_params}), twin
+        yield create_bus(rig.bus.driver, specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params}), twin
 
 
 @contextlib.contextmanager

@@ -140,7 +140,7 @@ def one_fault_run(rig, kind: str, actuator_id: int, at: float, tmp: Path) -> dic
     rec = tmp / "run.csv"
     timer = None
     with start_twin(driver, specs, faults) as twin:
-        bus = create_bus(driver, specs, **{**rig.bus.params, **twin.bus_params})
+        bus = create_bus(driver, specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
 
         def on_origin(t: float) -> None:
             nonlocal timer
@@ -256,7 +256,7 @@ def count(*_):
 rig = load_rig("dynamixel_leg", calibration=False)
 specs = rig.actuator_specs()
 with start_twin("dynamixel", specs, [], mode="thread") as twin:
-    bus = create_bus("dynamixel", specs, **{**rig.bus.params, **twin.bus_params})
+    bus = create_bus("dynamixel", specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
     ControlLoop(rig, bus, StandInSolver(rig.human_joints), open_input("trajectory:squat"),
                 LoopOptions(duration_s=60, record=rec, flush_every=flush_every, startup_speed=1.0,
                             on_tick=count)).run()
@@ -349,7 +349,7 @@ def soak_stress(seconds: float = 10.0, busy: int | None = None) -> StressResult:
     try:
         with tempfile.TemporaryDirectory() as d, start_twin("dynamixel", specs, []) as twin:
             rec = Path(d) / "stress.csv"
-            bus = create_bus("dynamixel", specs, **{**rig.bus.params, **twin.bus_params})
+            bus = create_bus("dynamixel", specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
             orig = bus.write_positions
             last = [None]
 

@@ -157,7 +157,7 @@ def soak_udp(n: int, seed: int = 0, source_factory=None, progress=None) -> UdpRe
 
         try:
             with start_twin(rig.bus.driver, specs, []) as twin:
-                bus = create_bus(rig.bus.driver, specs, **{**rig.bus.params, **twin.bus_params})
+                bus = create_bus(rig.bus.driver, specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
                 writes: list[float] = []
                 orig_write = bus.write_positions
 
