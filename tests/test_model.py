@@ -338,6 +338,10 @@ def test_paper_results_need_the_acceptance_too():
     assert not paper_results(up, {**down, "com_ap_m": 0.095})["load_keeps_heels_down"]  # COM only 0.5 cm
     assert not paper_results(up, {**down, "pelvis_error_m": 0.05})["load_keeps_heels_down"]  # a stalled squat
     assert not paper_results({**up, "com_in_polygon_all_frames": False}, down)["heels_rise_unloaded"]
+    assert not paper_results({**up, "statics_infeasible_frames": 3}, down)["heels_rise_unloaded"]
+    # Without muscle forces (min_norm) only the kinematic invariants are judged.
+    nf = {"max_bound_violation": None, "statics_infeasible_frames": 29}
+    assert paper_results({**up, **nf}, {**down, **nf})["load_keeps_heels_down"]
 
 
 def test_squat_loads_command_writes_both_runs_and_the_verdicts(tmp_path, capsys):
