@@ -144,6 +144,8 @@ def cmd_demo(args) -> int:
     heel = solver.heel
     stats["heel_rise_max_m"] = {"left": max((h[1] for h in heel), default=0.0),
                                 "right": max((h[2] for h in heel), default=0.0)}
+    # The higher heel of the IK posture at the end of the run (back to standing: ≈ 0).
+    stats["heel_height_end_m"] = max(heel[-1][1], heel[-1][2]) if heel else 0.0
     stats["criterion"] = args.criterion
     stats["model"] = solver.solver.model.source
     stats["plots"] = str(_plots(record, heel, args.out))
@@ -154,5 +156,6 @@ def cmd_demo(args) -> int:
         print(_summary_table(stats))
         hr = stats["heel_rise_max_m"]
         print(f"heel rise (IK)        left {1000 * hr['left']:.1f} mm, right {1000 * hr['right']:.1f} mm (max over the run)")
+        print(f"heel height at end    {1000 * stats['heel_height_end_m']:.1f} mm (the higher heel, IK posture)")
         print(f"plots                 {stats['plots']}")
     return 3 if stats["faults"] or not stats["torque_off_at_exit"] else 0
