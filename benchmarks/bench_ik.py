@@ -23,10 +23,11 @@ def _steps(criterion: str) -> list:
         # A slow squat down and up: ≈ 1 mm of pelvis travel per step.
         depth = 0.15 * (1 - np.cos(2 * np.pi * k / N_STEPS)) / 2
         target = target0 + np.array([0.0, 0.0, -depth])
+        # One step and taking it (the IK reuses the state its step check evaluated, as the
+        # control loop does).
         t0 = time.perf_counter()
-        q, _, _ = ik.step(target)
+        ik.advance(target)
         out.append((time.perf_counter() - t0) * 1e3)
-        ik.q = q
     return out
 
 
@@ -48,8 +49,7 @@ def _breakdown(criterion: str = "muscle") -> dict:
         t2 = time.perf_counter()
         ik.statics.sensitivity(q, res, st)
         t3 = time.perf_counter()
-        q2, sr, _ = ik.step(ik.pelvis0 + np.array([0, 0, -0.001 * k]))
-        ik.q = q2
+        sr = ik.advance(ik.pelvis0 + np.array([0, 0, -0.001 * k]))
         rows["model_eval"].append((t1 - t0) * 1e3)
         rows["statics"].append((t2 - t1) * 1e3)
         rows["sensitivity"].append((t3 - t2) * 1e3)

@@ -54,13 +54,21 @@ class Residual:
 
 @dataclass
 class StepResult:
+    """One step: Δθ, what became of it, and (`residuals`) what its rows could not remove."""
+
     dtheta: np.ndarray
     status: StepStatus
-    residuals: tuple[Residual, ...] = ()
+    rows: tuple[Rows, ...] = ()
     qp_ms: float = 0.0
     halvings: int = 0
     levels: tuple[Level, ...] = ()  # the levels that had rows
     state: State | None = None  # the model state at the checked new posture (set by `IK.step`)
+    qps: int = 0  # QPs solved
+
+    @property
+    def residuals(self) -> tuple[Residual, ...]:
+        """Per task and limit, the residual of its rows at the step taken (linearised), in its unit."""
+        return residuals(self.rows, self.dtheta)
 
     def residual(self, level: Level) -> float:
         """Largest residual of a level (0 when it had no rows)."""
@@ -129,10 +137,11 @@ class LexicographicSolver:
     A level is first tried hard (one QP with the criterion as objective): if that is feasible,
     the level is met exactly. Only a level that cannot be met gets a second QP,
     min ‖v‖² + ε‖Δθ‖² over its row violations v, and its achieved violation is then
-    frozen (plus `ORDER_TOL`) for every lower level. Consecutive levels are tried together:
-    the levels above the one that was unmet at the previous step first (the only state kept: a
-    search hint that does not change the result), then that level alone, then all the rest.
-    Cost: 1 QP when every level is met, typically 4 when one is not.
+    frozen (plus `FREEZE_TOL`) for every lower level. Consecutive levels are tried together: the
+    levels above the one that was unmet at the previous step first (the only state kept: a
+    search hint that does not change the result), then that level alone, then all the rest; a
+    group that fails is bisected to its first unmet level. Cost: 1 QP when every level is met,
+    typically 3–5 when one is not.
     """
 
     def __init__(self):
@@ -163,11 +172,22 @@ class LexicographicSolver:
             if sol is not None:
                 fixed += blocks[k:end]
                 x, final, k = sol, True, end
-                single = single or end == hint  # the level unmet last time: alone next
+                single = end == hint  # the level unmet last time: alone next
                 continue
             if end - k > 1:
-                single = True  # narrow down to the first level that cannot be met
-                continue
+                # Find the first level that cannot be added hard by bisection (met prefixes are
+                # nested), then relax that one.
+                good, bad = k, end  # [k:good] is known feasible, [k:bad] infeasible
+                while bad - good > 1:
+                    mid = (good + bad) // 2
+                    sol = self._hard(qp.H, qp.f, lo, hi, fixed + blocks[k:mid])
+                    nqp += 1
+                    if sol is not None:
+                        good, x, final = mid, sol, True
+                    else:
+                        bad = mid
+                fixed += blocks[k:good]
+                k = good
             relaxed = None
             for reg in SLACK_REGS:  # a larger regulariser only where the dual solver fails
                 relaxed = self._least_violation(qp.H, qp.f, lo, hi, fixed, blocks[k], reg)
@@ -254,11 +274,10 @@ def solve_step(ctx: StepContext, objects: Sequence, criterion, solver: "Lexicogr
     rows = [o.rows(ctx) for o in objects]
     H, f = criterion.terms(ctx)
     qp = stack(H, f, rows)
-    x, _ = (solver or LexicographicSolver()).solve(qp)
+    x, nqp = (solver or LexicographicSolver()).solve(qp)
     ms = (time.perf_counter() - t0) * 1e3
     if x is None:
-        z = np.zeros(n)
-        return StepResult(z, StepStatus.SOLVER_FAILED, residuals(rows, z), ms, levels=qp.levels)
+        return StepResult(np.zeros(n), StepStatus.SOLVER_FAILED, tuple(rows), ms, levels=qp.levels, qps=nqp)
     # The simple bounds hold exactly (daqp keeps them hard up to rounding): clip the rounding.
     x = np.clip(x, qp.bl[:n], qp.bu[:n])
-    return StepResult(x, StepStatus.TAKEN, residuals(rows, x), ms, levels=qp.levels)
+    return StepResult(x, StepStatus.TAKEN, tuple(rows), ms, levels=qp.levels, qps=nqp)
