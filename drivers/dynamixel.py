@@ -34,48 +34,30 @@ from muscleik.drivers.bus import (
     StatusError,
     TorqueStateError,
 )
-from muscleik.drivers.dynamixel_tables import (
-    AMPS_PER_CURRENT_UNIT,
-    MODELS_BY_NUMBER,
-    OPERATING_MODES,
-    RAD_PER_TICK,
-    RADS2_PER_ACCELERATION_UNIT,
-    RADS_PER_VELOCITY_UNIT,
-    STATUS_ERRORS,
-    TICKS_PER_REV,
-    Model,
-    decode_hardware_error,
-)
+from muscleik.drivers.dynamixel_tables import MODELS_BY_NUMBER, STATUS_ERRORS, Model, decode_hardware_error
 
-CENTER_TICK = 2048
-
-ADDR_TORQUE_ENABLE = 64
-ADDR_HW_ERROR = 70
-ADDR_GOAL_POSITION = 116
-ADDR_INDIRECT_ADDRESS = 168
-ADDR_INDIRECT_DATA = 224
-
-# State layout in the indirect data area: (name, address, size, signed). The order keeps a
-# one-byte field that can never be 0xFF or 0xFD (error bits, temperature, voltage high byte)
-# between the multi-byte signed fields, so in position mode the packet never needs byte
-# stuffing: the SDK's fastSyncRead does not remove stuffing.
-STATE_LAYOUT = (
-    ("present_current", 126, 2, True),
-    ("hardware_error_status", 70, 1, False),
-    ("present_velocity", 128, 4, True),
-    ("present_temperature", 146, 1, False),
-    ("present_position", 132, 4, True),
-    ("present_input_voltage", 144, 2, False),
-)
-STATE_SIZE = sum(f[2] for f in STATE_LAYOUT)
+# The state read in one sync read of the indirect data area, by control-table field name (each
+# model's table gives address, size, sign and unit). The order keeps a one-byte field that can
+# never be 0xFF or 0xFD (error bits, temperature, voltage high byte) between the multi-byte
+# signed fields, so in position mode the packet never needs byte stuffing: the SDK's
+# fastSyncRead does not remove stuffing.
+STATE_FIELDS = ("present_current", "hardware_error_status", "present_velocity", "present_temperature",
+                "present_position", "present_input_voltage")
+# Fields the cyclic path reaches with one group transaction: every model on a bus must agree.
+GROUP_FIELDS = ("torque_enable", "goal_position", "indirect_address_1", "indirect_data_1")
+_DEFAULT_MODEL = MODELS_BY_NUMBER[1020]  # before a servo has answered (its error byte only)
 
 
-def rad_to_ticks(rad: float | np.ndarray) -> np.ndarray:
-    return np.rint(np.asarray(rad) / RAD_PER_TICK + CENTER_TICK).astype(np.int64)
+def state_size(model: Model) -> int:
+    return sum(model[n].size for n in STATE_FIELDS)
 
 
-def ticks_to_rad(ticks: int | np.ndarray) -> np.ndarray:
-    return (np.asarray(ticks, dtype=float) - CENTER_TICK) * RAD_PER_TICK
+def rad_to_ticks(rad: float | np.ndarray, model: Model = _DEFAULT_MODEL) -> np.ndarray:
+    return np.rint(model.to_ticks(np.asarray(rad, dtype=float))).astype(np.int64)
+
+
+def ticks_to_rad(ticks: int | np.ndarray, model: Model = _DEFAULT_MODEL) -> np.ndarray:
+    return model.to_rad(np.asarray(ticks, dtype=float))
 
 
 class _Port(PortHandler):
@@ -151,11 +133,19 @@ class DynamixelBus(Bus):
             e.code = code
             raise e
         if error & 0x80 and not alert_ok and aid is not None:
-            bits, res, _ = self._ph.read1ByteTxRx(self._port, aid, ADDR_HW_ERROR)
+            bits, res, _ = self._ph.read1ByteTxRx(self._port, aid, self._addr(aid, "hardware_error_status"))
             names = decode_hardware_error(bits) if res == COMM_SUCCESS else ["unreadable"]
             e = HardwareFault(f"{what}: hardware error status {bits:#04x} ({', '.join(names)}); reboot to clear", aid)
             e.bits = bits
             raise e
+
+    def _addr(self, aid: int, name: str) -> int:
+        """Address of field `name` in servo `aid`'s control table."""
+        return self.models.get(aid, _DEFAULT_MODEL)[name].address
+
+    def _group_addr(self, name: str) -> int:
+        """Address of `name`, the same on every servo of the bus (checked at open)."""
+        return self._group[name]
 
     def _timeout_text(self) -> str:
         return f"{self.timeout_ms:g} ms" if self.timeout_ms is not None else "the SDK timeout (2 x LATENCY_TIMER + 2 ms)"
@@ -189,6 +179,7 @@ class DynamixelBus(Bus):
                 if spec_model and spec_model != info.model:
                     raise BusError(f"configured as {spec_model} but the servo reports {info.model}", aid)
                 self.models[aid] = MODELS_BY_NUMBER[info.model_number]
+            self._check_layouts()
             self._map_state_registers()
             self._build_groups()
             self._install_signal_handlers()
@@ -198,21 +189,43 @@ class DynamixelBus(Bus):
             raise
         self._goal_synced = False
 
+    def _check_layouts(self) -> None:
+        """The group transactions need one address and size per field for all servos."""
+        first = self.models[self.ids[0]] if self.ids else _DEFAULT_MODEL  # a scan opens an empty bus
+        for name in GROUP_FIELDS + ("goal_position",):
+            for aid in self.ids:
+                a, b = first[name], self.models[aid][name]
+                if (a.address, a.size) != (b.address, b.size):
+                    raise BusError(f"{name} is at address {b.address} ({b.size} bytes) on {self.models[aid].name} but "
+                                   f"at {a.address} ({a.size} bytes) on {first.name}: one sync transaction cannot "
+                                   f"reach both; put servos of one control-table layout on a bus", aid)
+        sizes = {state_size(m) for m in self.models.values()} or {state_size(first)}
+        if len(sizes) != 1 or any(state_size(m) > m.indirect_count for m in self.models.values()):
+            raise BusError(f"state fields need {sorted(sizes)} indirect data bytes; models on the bus differ "
+                           f"or have fewer indirect addresses")
+        self._group = {name: first[name].address for name in GROUP_FIELDS}
+        self._goal_size = first["goal_position"].size
+        self._state_size = sizes.pop()
+        # per servo, ordered as ids: field units and position conversions for read_state
+        self._units = {n: np.array([self.models[i][n].unit for i in self.ids]) for n in STATE_FIELDS}
+        self._center = np.array([self.models[i].center_tick for i in self.ids], float)
+        self._max_tick = np.array([self.models[i].ticks_per_rev - 1 for i in self.ids])
+
     def _map_state_registers(self) -> None:
-        """Point indirect addresses 1..STATE_SIZE at the state fields (see STATE_LAYOUT)."""
-        addrs: list[int] = []
-        for _, address, size, _ in STATE_LAYOUT:
-            addrs += [address + k for k in range(size)]
-        data: list[int] = []
-        for a in addrs:
-            data += _le(a, 2)
+        """Point indirect addresses 1.. at the state fields (see STATE_FIELDS), per model."""
         for aid in self.ids:
-            result, error = self._ph.writeTxRx(self._port, aid, ADDR_INDIRECT_ADDRESS, len(data), data)
+            m = self.models[aid]
+            data: list[int] = []
+            for name in STATE_FIELDS:
+                f = m[name]
+                for k in range(f.size):
+                    data += _le(f.address + k, m["indirect_address_1"].size)
+            result, error = self._ph.writeTxRx(self._port, aid, m["indirect_address_1"].address, len(data), data)
             self._check(aid, result, error, "mapping indirect addresses", alert_ok=True)
 
     def _build_groups(self) -> None:
-        self._gsw = GroupSyncWrite(self._port, self._ph, ADDR_GOAL_POSITION, 4)
-        self._gsr = GroupSyncRead(self._port, self._ph, ADDR_INDIRECT_DATA, STATE_SIZE)
+        self._gsw = GroupSyncWrite(self._port, self._ph, self._group_addr("goal_position"), self._goal_size)
+        self._gsr = GroupSyncRead(self._port, self._ph, self._group_addr("indirect_data_1"), self._state_size)
         for aid in self.ids:
             self._gsr.addParam(aid)
         self._fast = self.fast_sync_read and all(m.fast_sync_read for m in self.models.values())
@@ -264,7 +277,7 @@ class DynamixelBus(Bus):
         if self._port is None:
             return
         self._port.is_using = False  # an interrupted transaction is abandoned
-        g = GroupSyncWrite(self._port, self._ph, ADDR_TORQUE_ENABLE, 1)
+        g = GroupSyncWrite(self._port, self._ph, self._group_addr("torque_enable"), 1)
         for aid in self.ids:
             g.addParam(aid, [0])
         g.txPacket()
@@ -316,19 +329,19 @@ class DynamixelBus(Bus):
             spec, m = self.actuators[aid], self.models[aid]
             opts = dict(spec.options)
             mode_name = str(opts.get("operating_mode", "position"))
-            if mode_name not in OPERATING_MODES:
-                raise ValueError(f"actuator {aid}: unknown operating_mode {mode_name!r}; known: {', '.join(OPERATING_MODES)}")
+            if mode_name not in m.operating_modes:
+                raise ValueError(f"actuator {aid}: unknown operating_mode {mode_name!r}; known: {', '.join(m.operating_modes)}")
             self._write(aid, "return_delay_time", 0)
-            self._write(aid, "operating_mode", OPERATING_MODES[mode_name])
-            lo, hi = (int(np.clip(t, 0, TICKS_PER_REV - 1)) for t in rad_to_ticks([spec.min_rad, spec.max_rad]))
+            self._write(aid, "operating_mode", m.operating_modes[mode_name])
+            lo, hi = (int(np.clip(t, 0, m.ticks_per_rev - 1)) for t in rad_to_ticks([spec.min_rad, spec.max_rad], m))
             self._write(aid, "min_position_limit", lo)
             self._write(aid, "max_position_limit", hi)
             if "current_limit" in opts:
-                self._write(aid, "current_limit", int(round(float(opts["current_limit"]) / AMPS_PER_CURRENT_UNIT)))
+                self._write(aid, "current_limit", int(round(float(opts["current_limit"]) / m["current_limit"].unit)))
             vmax = m["velocity_limit"].default
-            self._write(aid, "profile_velocity", int(np.clip(round(spec.max_velocity / RADS_PER_VELOCITY_UNIT), 1, vmax)))
+            self._write(aid, "profile_velocity", int(np.clip(round(spec.max_velocity / m["profile_velocity"].unit), 1, vmax)))
             acc = float(opts.get("profile_acceleration", 0.0))
-            self._write(aid, "profile_acceleration", int(round(acc / RADS2_PER_ACCELERATION_UNIT)))
+            self._write(aid, "profile_acceleration", int(round(acc / m["profile_acceleration"].unit)))
             if spec.kp is not None:
                 self._write(aid, "position_p_gain", int(spec.kp))
             if spec.kd is not None:
@@ -339,11 +352,13 @@ class DynamixelBus(Bus):
         """Set every goal to the present position (checked writes); returns those positions (rad)."""
         self._require_open()
         state = self.read_state()
-        ticks = rad_to_ticks(state.position)
-        for aid, t in zip(self.ids, ticks):
-            self._write(aid, "goal_position", int(t))
+        out = np.empty(len(self.ids))
+        for k, (aid, rad) in enumerate(zip(self.ids, state.position)):
+            t = int(rad_to_ticks(rad, self.models[aid]))
+            self._write(aid, "goal_position", t)
+            out[k] = ticks_to_rad(t, self.models[aid])
         self._goal_synced = True
-        return ticks_to_rad(ticks)
+        return out
 
     def enable_torque(self) -> None:
         """Torque on for every servo; refused unless `sync_goal_to_present` ran since open/torque off."""
@@ -353,7 +368,7 @@ class DynamixelBus(Bus):
                                    "(goal must equal the present position)")
         try:
             for aid in self.ids:
-                result, error = self._ph.write1ByteTxRx(self._port, aid, ADDR_TORQUE_ENABLE, 1)
+                result, error = self._ph.write1ByteTxRx(self._port, aid, self._addr(aid, "torque_enable"), 1)
                 self._check(aid, result, error, "torque on")
         except BusError:
             self.disable_torque()
@@ -366,13 +381,13 @@ class DynamixelBus(Bus):
         self._torque_on = False
         self._goal_synced = False
         port.is_using = False
-        g = GroupSyncWrite(port, self._ph, ADDR_TORQUE_ENABLE, 1)
+        g = GroupSyncWrite(port, self._ph, self._group_addr("torque_enable"), 1)
         for aid in self.ids:
             g.addParam(aid, [0])
         g.txPacket()
         unreachable = []
         for aid in self.ids:
-            result, error = self._ph.write1ByteTxRx(port, aid, ADDR_TORQUE_ENABLE, 0)
+            result, error = self._ph.write1ByteTxRx(port, aid, self._addr(aid, "torque_enable"), 0)
             if result != COMM_SUCCESS:
                 unreachable.append(aid)
         return unreachable
@@ -381,7 +396,7 @@ class DynamixelBus(Bus):
         port = self._require_open()
         out = {}
         for aid in self.ids:
-            value, result, error = self._ph.read1ByteTxRx(port, aid, ADDR_TORQUE_ENABLE)
+            value, result, error = self._ph.read1ByteTxRx(port, aid, self._addr(aid, "torque_enable"))
             self._check(aid, result, error, "reading torque enable", alert_ok=True)
             out[aid] = bool(value)
         return out
@@ -391,11 +406,11 @@ class DynamixelBus(Bus):
         """Goal positions (rad) for all servos in one sync write; returns what was sent (clamped)."""
         port = self._require_open()
         rad = self.clamp(positions)
-        ticks = rad_to_ticks(rad)
-        for aid, t in zip(self.ids, ticks):
+        ticks = np.rint(rad / self._units["present_position"] + self._center).astype(np.int64)
+        for k, (aid, t) in enumerate(zip(self.ids, ticks)):
             if self.actuators[aid].options.get("operating_mode", "position") == "position":
-                t = min(max(int(t), 0), TICKS_PER_REV - 1)
-            data = _le(int(t), 4)
+                t = min(max(int(t), 0), int(self._max_tick[k]))
+            data = _le(int(t), self._goal_size)
             if not self._gsw.changeParam(aid, data):
                 self._gsw.addParam(aid, data)
         result = self._gsw.txPacket()
@@ -425,23 +440,26 @@ class DynamixelBus(Bus):
             port.is_using = False
             self._diagnose(result)
         n = len(self.ids)
-        vals = {name: np.empty(n) for name, *_ in STATE_LAYOUT}
+        vals = {name: np.empty(n) for name in STATE_FIELDS}
         for k, aid in enumerate(self.ids):
             data = bytes(self._gsr.data_dict[aid])
-            if len(data) != STATE_SIZE:
-                raise CrcError(f"sync read returned {len(data)} bytes instead of {STATE_SIZE}", aid)
+            if len(data) != self._state_size:
+                raise CrcError(f"sync read returned {len(data)} bytes instead of {self._state_size}", aid)
             off = 0
-            for name, _, size, signed in STATE_LAYOUT:
-                vals[name][k] = int.from_bytes(data[off : off + size], "little", signed=signed)
-                off += size
+            m = self.models[aid]
+            for name in STATE_FIELDS:
+                f = m[name]
+                vals[name][k] = int.from_bytes(data[off : off + f.size], "little", signed=f.signed)
+                off += f.size
+        u = self._units
         state = ActuatorState(
             ids=self.ids,
-            position=ticks_to_rad(vals["present_position"]),
-            velocity=vals["present_velocity"] * RADS_PER_VELOCITY_UNIT,
-            effort=vals["present_current"] * AMPS_PER_CURRENT_UNIT,
+            position=(vals["present_position"] - self._center) * u["present_position"],
+            velocity=vals["present_velocity"] * u["present_velocity"],
+            effort=vals["present_current"] * u["present_current"],
             error=vals["hardware_error_status"].astype(np.int64),
-            temperature=vals["present_temperature"].astype(float),
-            voltage=vals["present_input_voltage"] * 0.1,
+            temperature=vals["present_temperature"] * u["present_temperature"],
+            voltage=vals["present_input_voltage"] * u["present_input_voltage"],
             stamp=stamp,
             effort_unit="A",
         )
@@ -468,7 +486,7 @@ class DynamixelBus(Bus):
         self._port.clearPort()
         for aid in self.ids:
             self._port.clearPort()
-            value, res, error = self._ph.read1ByteTxRx(self._port, aid, ADDR_HW_ERROR)
+            value, res, error = self._ph.read1ByteTxRx(self._port, aid, self._addr(aid, "hardware_error_status"))
             try:
                 self._check(aid, res, error, "sync read", alert_ok=True)
             except BusError as e:

@@ -99,9 +99,23 @@ def _x_series(current_limit: int, velocity_limit: int, pos_p: int, pos_d: int, v
     }
 
 
+OPERATING_MODES: dict[str, int] = {
+    "current": 0,
+    "velocity": 1,
+    "position": 3,
+    "extended_position": 4,
+    "current_based_position": 5,
+    "pwm": 16,
+}
+
+
 @dataclass(frozen=True)
 class Model:
-    """One servo model: name, model number, control table, size of the table in bytes."""
+    """One servo model: name, model number, control table, size of the table in bytes, where
+    its EEPROM area ends (addresses below are locked while torque is on), how many indirect
+    address/data pairs it has (from `indirect_address_1` / `indirect_data_1`), its operating
+    modes (name -> Operating Mode value). Everything the driver and the emulator need to know
+    about a model is here: a new model is a new table."""
 
     name: str
     number: int
@@ -110,12 +124,37 @@ class Model:
     fast_sync_read: bool = True  # supported by X-series firmware v45 and later
     indirect_count: int = 28
     max_torque_nm: float = field(default=0.0, compare=False)
+    eeprom_end: int = EEPROM_END
+    operating_modes: Mapping[str, int] = field(default_factory=lambda: dict(OPERATING_MODES), compare=False)
 
     def __getitem__(self, name: str) -> Field:
         try:
             return self.fields[name]
         except KeyError:
             raise KeyError(f"{self.name} has no control table field {name!r}") from None
+
+    @property
+    def ticks_per_rev(self) -> int:
+        """Position counts per revolution: one more than the largest position limit."""
+        return self["max_position_limit"].default + 1
+
+    @property
+    def center_tick(self) -> int:
+        """The position count of 0 rad (the middle of the range)."""
+        return self.ticks_per_rev // 2
+
+    @property
+    def read_only(self) -> frozenset[int]:
+        """Every address covered by a read-only field (writes there are access errors)."""
+        return frozenset(a for f in self.fields.values() if f.access == "R" for a in range(f.address, f.address + f.size))
+
+    def to_ticks(self, rad):
+        """Position rad -> counts (float; the caller rounds), 0 rad at `center_tick`."""
+        return rad / self["present_position"].unit + self.center_tick
+
+    def to_rad(self, ticks):
+        """Position counts -> rad."""
+        return (ticks - self.center_tick) * self["present_position"].unit
 
 
 MODELS_BY_NUMBER: dict[int, Model] = {
@@ -129,7 +168,8 @@ for _n, _m in list(MODELS_BY_NUMBER.items()):
     # Model Number is read-only data: its default is the model's own number.
     _f = dict(_m.fields)
     _f["model_number"] = Field(0, 2, access="R", default=_n)
-    MODELS_BY_NUMBER[_n] = Model(_m.name, _n, _f, _m.table_size, _m.fast_sync_read, _m.indirect_count, _m.max_torque_nm)
+    MODELS_BY_NUMBER[_n] = Model(_m.name, _n, _f, _m.table_size, _m.fast_sync_read, _m.indirect_count, _m.max_torque_nm,
+                                 _m.eeprom_end, _m.operating_modes)
 MODELS_BY_NAME: dict[str, Model] = {m.name: m for m in MODELS_BY_NUMBER.values()}
 
 HARDWARE_ERROR_BITS: dict[int, str] = {
@@ -150,14 +190,12 @@ STATUS_ERRORS: dict[int, str] = {
     7: "access error",
 }
 
-OPERATING_MODES: dict[str, int] = {
-    "current": 0,
-    "velocity": 1,
-    "position": 3,
-    "extended_position": 4,
-    "current_based_position": 5,
-    "pwm": 16,
-}
+
+
+def register_model(model: Model) -> None:
+    """Make a servo model known to the driver and the emulator by its number and name."""
+    MODELS_BY_NUMBER[model.number] = model
+    MODELS_BY_NAME[model.name] = model
 
 
 def model_by_name(name: str) -> Model:

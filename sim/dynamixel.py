@@ -31,11 +31,7 @@ from multiprocessing.connection import Connection
 from typing import Iterable, Mapping, Sequence
 
 from muscleik.drivers.dynamixel_tables import (
-    EEPROM_END,
     MODELS_BY_NAME,
-    RPM2_PER_ACCELERATION_UNIT as _ACC_UNIT,
-    RPM_PER_VELOCITY_UNIT as _RPM_UNIT,
-    TICKS_PER_REV,
     Model,
     hardware_error_bits,
     model_by_name,
@@ -43,9 +39,6 @@ from muscleik.drivers.dynamixel_tables import (
 from muscleik.sim import FaultSpec
 from muscleik.sim import dxl_protocol as P
 
-# Read-only addresses outside the named fields (any write there is an access error).
-_READ_ONLY_RANGES = [(0, 7), (69, 71), (120, 148)]
-_VALID_OPERATING_MODES = {0, 1, 3, 4, 5, 16}
 SIM_TIMEOUT_MS = 100.0  # the driver's reply timeout on the twin (see DynamixelTwin.bus_params)
 
 
@@ -58,13 +51,23 @@ class _ActiveFault:
 class Servo:
     """One emulated servo: a control table plus a motion model, times in seconds."""
 
-    def __init__(self, servo_id: int, model: Model, now: float = 0.0, position_ticks: float = 2048.0):
+    def __init__(self, servo_id: int, model: Model, now: float = 0.0, position_ticks: float | None = None):
         self.model = model
+        # every address and size from the model's control table (a new model is a new table)
+        a = {n: f.address for n, f in model.fields.items()}
+        self._a = a
+        self._torque, self._id_addr, self._baud, self._hw = a["torque_enable"], a["id"], a["baud_rate"], a["hardware_error_status"]
+        self._level, self._delay, self._temp, self._reg = (a["status_return_level"], a["return_delay_time"],
+                                                           a["present_temperature"], a["registered_instruction"])
+        self._ind_addr, self._ind_size = a["indirect_address_1"], model["indirect_address_1"].size
+        self._ind_data = a["indirect_data_1"]
+        self._read_only = model.read_only
+        self._modes = frozenset(model.operating_modes.values())
         self._at_rest = False
         self.table = bytearray(model.table_size)
         self._reset_fields(keep_id=False)
         self.set("id", servo_id)
-        self.pos = float(position_ticks)  # ticks
+        self.pos = float(model.center_tick if position_ticks is None else position_ticks)  # ticks
         self.vel = 0.0  # ticks/s
         self.acc = 0.0  # ticks/s^2
         self.t = now
@@ -76,20 +79,24 @@ class Servo:
     # ---------------------------------------------------------------- table access
     @property
     def id(self) -> int:
-        return self.table[7]
+        return self.table[self._id_addr]
+
+    @property
+    def torque_on(self) -> bool:
+        return bool(self.table[self._torque])
 
     def _reset_fields(self, keep_id: bool, keep_baud: bool = False, ram_only: bool = False) -> None:
-        saved = {"id": self.table[7], "baud_rate": self.table[8]}
+        saved = {"id": self.table[self._id_addr], "baud_rate": self.table[self._baud]}
         for name, f in self.model.fields.items():
-            if ram_only and f.address < EEPROM_END:
+            if ram_only and f.address < self.model.eeprom_end:
                 continue
             self._raw_write(f.address, f.size, f.default)
         for k in range(self.model.indirect_count):  # indirect addresses default to their own data
-            self._raw_write(168 + 2 * k, 2, 224 + k)
+            self._raw_write(self._ind_addr + self._ind_size * k, self._ind_size, self._ind_data + k)
         if keep_id:
-            self.table[7] = saved["id"]
+            self.table[self._id_addr] = saved["id"]
         if keep_baud:
-            self.table[8] = saved["baud_rate"]
+            self.table[self._baud] = saved["baud_rate"]
 
     def _raw_write(self, address: int, size: int, value: int) -> None:
         self.table[address : address + size] = (value & ((1 << (8 * size)) - 1)).to_bytes(size, "little")
@@ -103,12 +110,19 @@ class Servo:
         self._raw_write(f.address, f.size, int(value))
         self._at_rest = False
 
+    def set_quiet(self, name: str, value: int) -> None:
+        """Write a field that does not disturb the motion model (e.g. the realtime tick)."""
+        f = self.model[name]
+        self._raw_write(f.address, f.size, int(value))
+
     def _resolve(self, address: int) -> int:
         """Indirect data addresses read/write the address their indirect address points at."""
-        if 224 <= address < 224 + self.model.indirect_count:
-            k = address - 224
-            target = int.from_bytes(self.table[168 + 2 * k : 170 + 2 * k], "little")
-            if 64 <= target < self.model.table_size and not (224 <= target < 252):
+        d0, n = self._ind_data, self.model.indirect_count
+        if d0 <= address < d0 + n:
+            k = address - d0
+            at = self._ind_addr + self._ind_size * k
+            target = int.from_bytes(self.table[at : at + self._ind_size], "little")
+            if self.model.eeprom_end <= target < self.model.table_size and not (d0 <= target < d0 + n):
                 return target
         return address
 
@@ -125,9 +139,9 @@ class Servo:
             return P.ERR_ACCESS
         targets = [self._resolve(a) for a in range(address, address + n)]
         for a in targets:
-            if any(lo <= a < hi for lo, hi in _READ_ONLY_RANGES):
+            if a in self._read_only:
                 return P.ERR_ACCESS
-            if a < EEPROM_END and self.table[64]:
+            if a < self.model.eeprom_end and self.table[self._torque]:
                 return P.ERR_ACCESS
         staged = bytearray(self.table)
         for a, b in zip(targets, data):
@@ -135,28 +149,31 @@ class Servo:
         err = self._validate(staged)
         if err:
             return err
-        torque_before = self.table[64]
+        torque_before = self.table[self._torque]
         self.table[:] = staged
         self._at_rest = False
-        if self.table[64] and not torque_before and self.get("hardware_error_status") & self.get("shutdown"):
-            self.table[64] = 0  # a shut-down servo refuses torque until rebooted
+        if self.table[self._torque] and not torque_before and self.get("hardware_error_status") & self.get("shutdown"):
+            self.table[self._torque] = 0  # a shut-down servo refuses torque until rebooted
             return P.ERR_RESULT_FAIL
         self._clamp_goal()
         return 0
 
+    def _field(self, buf: bytearray, name: str) -> int:
+        f = self.model[name]
+        return int.from_bytes(buf[f.address : f.address + f.size], "little", signed=f.signed)
+
     def _validate(self, staged: bytearray) -> int:
-        if staged[7] > P.MAX_ID or staged[64] > 1 or staged[68] > 2:
+        if staged[self._id_addr] > P.MAX_ID or staged[self._torque] > 1 or staged[self._level] > 2:
             return P.ERR_DATA_RANGE
-        if staged[11] not in _VALID_OPERATING_MODES:
+        if self._field(staged, "operating_mode") not in self._modes:
             return P.ERR_DATA_RANGE
-        lo = int.from_bytes(staged[52:56], "little", signed=True)
-        hi = int.from_bytes(staged[48:52], "little", signed=True)
-        if not (0 <= lo <= hi <= 4095):
+        lo, hi = self._field(staged, "min_position_limit"), self._field(staged, "max_position_limit")
+        if not (0 <= lo <= hi <= self.model.ticks_per_rev - 1):
             return P.ERR_DATA_RANGE
         return 0
 
     def _clamp_goal(self) -> None:
-        if self.get("operating_mode") in (3,):
+        if self.get("operating_mode") == self.model.operating_modes["position"]:
             g = self.get("goal_position")
             self.set("goal_position", min(max(g, self.get("min_position_limit")), self.get("max_position_limit")))
 
@@ -168,18 +185,19 @@ class Servo:
         if dt <= 0:
             return
         if self._at_rest:  # nothing moves and nothing was written since the last publish
-            self._raw_write(120, 2, int(now * 1000) % 32768)
+            self.set_quiet("realtime_tick", int(now * 1000) % 32768)
             return
-        if not self.table[64]:
+        if not self.table[self._torque]:
             self.vel, self.acc = 0.0, 0.0
             self._publish()
             self._at_rest = True
             return
         goal = float(self.get("goal_position"))
         pv = self.get("profile_velocity") or self.get("velocity_limit") or 1023
-        vmax = pv * _RPM_UNIT / 60.0 * TICKS_PER_REV  # ticks/s
+        tick = self.model["present_position"].unit  # rad per position count
+        vmax = pv * self.model["profile_velocity"].unit / tick  # ticks/s
         pa = self.get("profile_acceleration")
-        amax = pa * _ACC_UNIT / 3600.0 * TICKS_PER_REV if pa else math.inf  # ticks/s^2
+        amax = pa * self.model["profile_acceleration"].unit / tick if pa else math.inf  # ticks/s^2
         v0 = self.vel
         # integrate in small steps so that long gaps between packets stay accurate
         steps = max(1, min(200, int(dt / 0.002) + 1))
@@ -204,10 +222,10 @@ class Servo:
         self._at_rest = self.vel == 0.0 and v0 == 0.0 and self.pos == goal
 
     def _publish(self) -> None:
-        vel_counts = self.vel * 60.0 / TICKS_PER_REV / _RPM_UNIT
+        vel_counts = self.vel * self.model["present_position"].unit / self.model["present_velocity"].unit
         # current: inertia + viscous + a small constant load, in 2.69 mA counts (consistent
         # in sign with acceleration and velocity; magnitudes are plausible, not identified)
-        current = 0.002 * self.acc + 0.05 * self.vel + (10.0 + self._extra_load) * (1 if self.table[64] else 0)
+        current = 0.002 * self.acc + 0.05 * self.vel + (10.0 + self._extra_load) * (1 if self.table[self._torque] else 0)
         limit = self.get("current_limit")
         current = max(-limit, min(limit, current))
         self.set("present_position", int(round(self.pos)))
@@ -223,7 +241,7 @@ class Servo:
         self._at_rest = False
         self.set("hardware_error_status", self.get("hardware_error_status") | bits)
         if bits & self.get("shutdown"):
-            self.table[64] = 0
+            self.table[self._torque] = 0
 
     def reboot(self) -> None:
         """RAM back to defaults (torque off, errors cleared); EEPROM and position kept."""
@@ -234,17 +252,17 @@ class Servo:
         self._publish()
 
     def factory_reset(self, option: int) -> int:
-        if self.table[64]:
+        if self.table[self._torque]:
             return P.ERR_ACCESS
         self._reset_fields(keep_id=option in (0x01, 0x02), keep_baud=option == 0x02)
         if option not in (0x01, 0x02):
-            self.table[7] = 1
+            self.table[self._id_addr] = 1
         self.set("goal_position", int(round(self.pos)))
         self._publish()
         return 0
 
     def status_error(self, error: int = 0) -> int:
-        return error | (P.ERR_ALERT if self.table[70] else 0)
+        return error | (P.ERR_ALERT if self.table[self._hw] else 0)
 
 
 class Emulator:
@@ -267,7 +285,7 @@ class Emulator:
         self.servos: dict[int, Servo] = {}
         for i, m in servos.items():
             mdl = m if isinstance(m, Model) else model_by_name(m)
-            self.servos[i] = Servo(i, mdl, self.start, positions.get(i, 2048.0))
+            self.servos[i] = Servo(i, mdl, self.start, positions.get(i))
         self.faults: list[_ActiveFault] = []
         for f in faults:
             self.inject(f)
@@ -310,7 +328,7 @@ class Emulator:
             if f.spec.kind == "hw-error":
                 s.raise_hardware_error(hardware_error_bits(f.spec.params.get("bits", "overload")))
             elif f.spec.kind == "over-temp":
-                s.table[146] = min(255, s.get("temperature_limit") + int(f.spec.params.get("by", 5)))
+                s.set("present_temperature", min(255, s.get("temperature_limit") + int(f.spec.params.get("by", 5))))
                 s.raise_hardware_error(1 << 2)
             f.applied = True
 
@@ -325,9 +343,9 @@ class Emulator:
     # ---------------------------------------------------------------- replies
     def _reply(self, now: float, s: Servo, error: int, params: bytes = b"", *, level_needed: int = 2,
                level: int | None = None) -> list[tuple[float, bytes]]:
-        if (s.table[68] if level is None else level) < level_needed or self._active(now, s.id, "no-reply"):
+        if (s.get("status_return_level") if level is None else level) < level_needed or self._active(now, s.id, "no-reply"):
             return []
-        delay = s.table[9] * 2e-6
+        delay = s.get("return_delay_time") * s.model["return_delay_time"].unit
         d = self._active(now, s.id, "delay")
         if d:
             delay += float(d.params.get("ms", 5.0)) * 1e-3
@@ -371,7 +389,9 @@ class Emulator:
             for i in targets:
                 s = self._present(now, i)
                 if s is not None:
-                    out += self._reply(now, s, 0, s.table[0:2] + s.table[6:7], level_needed=0)
+                    mn, fw = s.model["model_number"], s.model["firmware_version"]
+                    info = s.table[mn.address : mn.address + mn.size] + s.table[fw.address : fw.address + fw.size]
+                    out += self._reply(now, s, 0, info, level_needed=0)
             return out
         if inst in (P.INST_SYNC_READ, P.INST_FAST_SYNC_READ, P.INST_SYNC_WRITE, P.INST_BULK_READ, P.INST_BULK_WRITE):
             if not bcast:
@@ -384,7 +404,7 @@ class Emulator:
                 if s is not None and s.registered:
                     addr, data = s.registered
                     s.registered = None
-                    s.table[69] = 0
+                    s.set("registered_instruction", 0)
                     s.write(addr, data)
             return []  # the SDK does not wait for a status after ACTION
         targets = sorted(self.servos) if bcast else [pid]
@@ -413,9 +433,9 @@ class Emulator:
                 if addr + len(prm) - 2 > s.model.table_size:
                     return self._reply(now, s, P.ERR_ACCESS)
                 s.registered = (addr, bytes(prm[2:]))
-                s.table[69] = 1
+                s.set("registered_instruction", 1)
                 return self._reply(now, s, 0)
-            level = s.table[68]  # a write that changes the level is answered under the old one
+            level = s.get("status_return_level")  # a write that changes the level is answered under the old one
             return self._reply(now, s, s.write(addr, bytes(prm[2:])), level=level)
         if inst == P.INST_REBOOT:
             r = self._reply(now, s, 0)
@@ -487,13 +507,13 @@ class Emulator:
         delay = 0.0
         for i in ids:
             s = self._present(now, i)
-            if s is None or s.table[68] < 1 or self._active(now, i, "no-reply"):
+            if s is None or s.get("status_return_level") < 1 or self._active(now, i, "no-reply"):
                 break
             err, data = s.read(addr, length)
             if len(data) != length:
                 break
             d = self._active(now, i, "delay")
-            delay += s.table[9] * 2e-6 if not blocks else 0.0
+            delay += s.get("return_delay_time") * s.model["return_delay_time"].unit if not blocks else 0.0
             if d:
                 delay += float(d.params.get("ms", 5.0)) * 1e-3
             blocks.append((s, err, data))
@@ -785,9 +805,9 @@ def start_twin(actuators: Sequence, faults: Sequence[FaultSpec | str] = (), *, m
     """Start an emulated bus with one servo per actuator (`ActuatorSpec`s or plain IDs).
 
     Each servo's model is the actuator's `model` if set, else `model` (default XM430-W350).
-    `positions` gives initial present positions in rad (0 rad = tick 2048). Returns the started twin.
+    `positions` gives initial present positions in rad (0 rad = the model's centre tick).
+    Returns the started twin.
     """
-    ticks = {i: 2048.0 + r * TICKS_PER_REV / (2 * math.pi) for i, r in (positions or {}).items()}
     default = model or "XM430-W350"
     servos: dict[int, str] = {}
     for a in actuators:
@@ -796,6 +816,7 @@ def start_twin(actuators: Sequence, faults: Sequence[FaultSpec | str] = (), *, m
         if m not in MODELS_BY_NAME:
             raise ValueError(f"actuator {aid}: unknown Dynamixel model {m!r}; known: {', '.join(sorted(MODELS_BY_NAME))}")
         servos[aid] = m
+    ticks = {i: float(MODELS_BY_NAME[servos[i]].to_ticks(r)) for i, r in (positions or {}).items() if i in servos}
     parsed = [FaultSpec.parse(f) if isinstance(f, str) else f for f in faults]
     return DynamixelTwin(servos, model=default, faults=parsed, baud=baud, mode=mode, positions=ticks).start()
 

@@ -319,3 +319,80 @@ def test_real_servos_answer():
     with bus:
         found = bus.scan()
     assert found, f"no Dynamixel answered on {port} at {baud} bit/s"
+
+
+# ----------------------------------------------------------------------------- a second control table
+def _shifted_model():
+    """A servo model that is only a table: every RAM field 16 bytes further up, four times the
+    position resolution, voltage in 10 mV counts (addresses, sizes and units all differ)."""
+    import dataclasses
+    import math
+
+    from muscleik.drivers.dynamixel_tables import MODELS_BY_NAME, Model
+
+    base = MODELS_BY_NAME["XM430-W350"]
+    fields = {}
+    for name, f in base.fields.items():
+        g = dataclasses.replace(f, address=f.address + 16) if f.address >= 64 else f
+        if name in ("present_position", "goal_position", "position_trajectory", "homing_offset",
+                    "min_position_limit", "max_position_limit"):
+            g = dataclasses.replace(g, unit=2 * math.pi / 16384)
+        fields[name] = g
+    fields["max_position_limit"] = dataclasses.replace(fields["max_position_limit"], default=16383)
+    fields["goal_position"] = dataclasses.replace(fields["goal_position"], default=8192)
+    fields["present_position"] = dataclasses.replace(fields["present_position"], default=8192)
+    fields["present_input_voltage"] = dataclasses.replace(fields["present_input_voltage"], unit=0.01, default=1200)
+    fields["model_number"] = dataclasses.replace(fields["model_number"], default=9999)
+    return Model("TEST-SHIFTED", 9999, fields, table_size=300, max_torque_nm=1.0)
+
+
+@pytest.fixture
+def shifted():
+    from muscleik.drivers import dynamixel_tables as T
+
+    m = _shifted_model()
+    T.register_model(m)
+    yield m
+    T.MODELS_BY_NUMBER.pop(m.number)
+    T.MODELS_BY_NAME.pop(m.name)
+
+
+def test_a_second_model_with_other_addresses_and_units_is_just_a_table(shifted):
+    import math
+
+    from muscleik.drivers import ActuatorSpec
+    from muscleik.sim.dynamixel import start_twin
+
+    acts = [ActuatorSpec(i, model="TEST-SHIFTED", min_rad=-1.0, max_rad=1.0, max_velocity=6.0) for i in (1, 2, 3)]
+    goal = np.array([0.3, -0.2, 0.1])
+    with start_twin(acts, mode="thread") as twin, create_bus("dynamixel", acts, timeout_ms=TIMEOUT_MS,
+                                                              signal_handlers=False, **twin.bus_params) as bus:
+        assert {i: m.name for i, m in bus.models.items()} == {1: "TEST-SHIFTED", 2: "TEST-SHIFTED", 3: "TEST-SHIFTED"}
+        bus.configure()
+        bus.sync_goal_to_present()
+        bus.enable_torque()
+        bus.write_positions(goal)
+        t_end = time.monotonic() + 3
+        while time.monotonic() < t_end:
+            state = bus.read_state()
+            if np.allclose(state.position, goal, atol=1e-3):
+                break
+            time.sleep(0.01)
+        assert state.position == pytest.approx(goal, abs=1e-3)
+        assert state.voltage == pytest.approx([12.0] * 3)
+        # oracle by hand: the goal sits at 116 + 16 in counts of 2π/16384 around 8192
+        raw = twin.table(1)
+        assert int.from_bytes(raw[132:136], "little", signed=True) == round(0.3 / (2 * math.pi / 16384)) + 8192
+        assert raw[80] == 1 and raw[64] == 0  # torque enable moved to 80; 64 is nothing here
+
+
+def test_models_of_different_layouts_on_one_bus_are_refused_by_name(shifted):
+    from muscleik.drivers import ActuatorSpec, BusError
+    from muscleik.sim.dynamixel import start_twin
+
+    acts = [ActuatorSpec(1, model="XM430-W350"), ActuatorSpec(2, model="TEST-SHIFTED")]
+    with start_twin(acts, mode="thread") as twin:
+        bus = create_bus("dynamixel", acts, timeout_ms=TIMEOUT_MS, signal_handlers=False, **twin.bus_params)
+        with pytest.raises(BusError, match="one sync transaction cannot reach both") as e:
+            bus.open()
+        assert e.value.actuator_id == 2
