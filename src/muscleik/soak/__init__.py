@@ -49,7 +49,8 @@ def run_campaign(*, fuzz: int = 0, safety: int = 0, faults_minutes: float = 0.0,
         udp = soak_udp(fuzz, seed, progress=lambda k: say(f"udp {k}/{fuzz}"))
         out["udp"] = {**{k: getattr(udp, k) for k in ("datagrams", "crashes", "estops_sent", "estops_honoured",
                                                       "unchecked_targets")},
-                      "runs": udp.runs, "bad_messages": udp.bad_messages, "examples": udp.examples,
+                      "runs": udp.runs, "bad_messages": udp.bad_messages, "torque_unconfirmed": udp.torque_unconfirmed,
+                      "examples": udp.examples,
                       "seconds": round(time.monotonic() - t, 1)}
     if safety:
         from muscleik.soak.safety import soak_safety

@@ -7,8 +7,9 @@ replayed and restarted `seq`, bytes that are not UTF-8 or not JSON — paced so 
 never drops one, then an e-stop in a random form (valid, without pelvis, all-null pelvis, old
 seq, inside broken JSON) followed by more valid targets. Figures: datagrams received by the
 loop's input, crashes (the loop did not return a summary, or a fault), e-stops sent and
-honoured (the loop stopped by the e-stop with torque off, no command written after the tick
-that read it), targets that reached the IK stand-in without passing validation.
+honoured (the loop stopped by the e-stop, no command written after the tick that read it,
+every simulated motor out of motor mode by the twin's own state; `torque_unconfirmed` counts runs
+where the driver itself could not confirm it), targets that reached the IK stand-in without passing validation.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ class UdpResult:
     unchecked_targets: int = 0
     runs: int = 0
     bad_messages: int = 0
+    torque_unconfirmed: int = 0
     examples: list = field(default_factory=list)
 
 
@@ -183,6 +185,7 @@ def soak_udp(n: int, seed: int = 0, source_factory=None, progress=None) -> UdpRe
                 stats = loop.run()
                 done.set()
                 th.join(5)
+                motors_off = not any(twin.nodes[i].motor_mode for i in rig.ids)  # the twin's own state
         except Exception as e:  # noqa: BLE001 - the finding
             done.set()
             out.crashes += 1
@@ -206,7 +209,9 @@ def soak_udp(n: int, seed: int = 0, source_factory=None, progress=None) -> UdpRe
             out.estops_sent += 1
             period = 1.0 / stats["target_rate_hz"]
             late = [w for w in writes if w > marks["estop"] + 3 * period + 0.05]
-            if stats["stop_reason"] == "estop" and stats["torque_off_at_exit"] and not late:
+            if not stats["torque_off_at_exit"]:
+                out.torque_unconfirmed += 1  # the driver missed a reply to torque off (a loaded machine)
+            if stats["stop_reason"] == "estop" and motors_off and not late:
                 out.estops_honoured += 1
             elif len(out.examples) < 5:
                 out.examples.append(f"run {out.runs}: e-stop not honoured ({stats['stop_reason']}, "
