@@ -21,6 +21,7 @@ def _cycle_ms(mode: str, cycles: int = CYCLES) -> dict:
 
     acts = [ActuatorSpec(i, max_velocity=6.0) for i in range(1, N_SERVOS + 1)]
     with start_twin("dynamixel", acts, mode=mode) as twin:
+        scheduling = twin.scheduling
         with create_bus("dynamixel", acts, timeout_ms=50.0, signal_handlers=False, **twin.bus_params) as bus:
             bus.configure()  # return delay time 0
             bus.sync_goal_to_present()
@@ -36,7 +37,7 @@ def _cycle_ms(mode: str, cycles: int = CYCLES) -> dict:
                     times[k - WARMUP] = time.perf_counter() - t0
     ms = times * 1e3
     return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)), "n": int(cycles),
-            "servos": N_SERVOS, "mode": mode, "max": float(ms.max())}
+            "servos": N_SERVOS, "mode": mode, "max": float(ms.max()), "emulator_scheduling": scheduling}
 
 
 def dxl_cycle_thread_ms() -> dict:

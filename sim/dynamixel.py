@@ -15,8 +15,9 @@ because the SDK implements only the master side. Layers, each usable alone:
 
 from __future__ import annotations
 
-import math
+import gc
 import heapq
+import math
 import os
 import select
 import signal
@@ -600,6 +601,38 @@ def _serve(emu: Emulator, master: int, stop_fds: Sequence[int], on_control=None)
                     return
 
 
+# Real servos answer within microseconds whatever the host is doing; an emulator process is
+# only as quick as the scheduler lets it be. On a loaded machine a normal-priority process waits
+# milliseconds for a core now and then (the status reply's tail, and a first ping missing a short
+# SDK timeout). Where the OS allows it (root or CAP_SYS_NICE) the emulator therefore asks for a
+# real-time round-robin slot; it blocks in select() between packets, so it takes no CPU it does
+# not use. Elsewhere it falls back to a better nice value, or to the default.
+REALTIME_PRIORITY = 10  # of 1..99: above ordinary work, below the kernel's own threads
+
+
+def _raise_priority() -> str:
+    """Best scheduling the OS grants this process: 'realtime', 'nice' or 'default'."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(REALTIME_PRIORITY))
+        return "realtime"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, -10)
+        return "nice"
+    except (AttributeError, OSError):
+        return "default"
+
+
+def _quiet_gc() -> None:
+    """No cyclic-GC pauses while serving: the set-up objects are frozen out of the collector and
+    the young-generation threshold raised (the per-packet objects are acyclic and freed by
+    reference counting)."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(100_000, 50, 50)
+
+
 def _child_main(fd: int) -> None:
     """Entry point of the emulator process: settings arrive on the control connection `fd`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
@@ -607,6 +640,9 @@ def _child_main(fd: int) -> None:
     servos, model, faults, positions = conn.recv()
     emu = Emulator(servos, model=model, faults=faults, positions=positions)
     master, slave, path = _open_pty()
+    emu.scheduling = _raise_priority()
+    _warm_up(emu)
+    _quiet_gc()
     conn.send(path)
 
     def on_control(fd: int) -> bool:
@@ -621,6 +657,17 @@ def _child_main(fd: int) -> None:
     finally:
         os.close(master)
         os.close(slave)
+
+
+def _warm_up(emu: Emulator) -> None:
+    """Run the packet path once on a scratch copy before the port is handed out, so that the
+    first real ping does not pay for first-call work (imports, caches) against the SDK's timeout."""
+    import copy
+
+    scratch = copy.deepcopy(emu)
+    for sid in list(scratch.servos)[:1]:
+        scratch.feed(P.encode(sid, P.INST_PING))
+        scratch.feed(P.encode(sid, P.INST_READ, bytes([132, 0, 4, 0])))
 
 
 def _control(emu: Emulator, msg: tuple, reply) -> bool:
@@ -652,11 +699,16 @@ def _control(emu: Emulator, msg: tuple, reply) -> bool:
             reply(emu.clock() - emu.start)
         elif op == "packets_seen":
             reply(emu.packets_seen)
+        elif op == "scheduling":
+            reply(getattr(emu, "scheduling", "default"))
         else:
             reply(ValueError(f"unknown control op {op!r}"))
     except Exception as e:  # sent back and raised in the caller
         reply(e)
     return True
+
+
+THREAD_SWITCH_INTERVAL = 100e-6  # s: GIL hand-over while a thread-mode twin runs
 
 
 class DynamixelTwin:
@@ -717,11 +769,18 @@ class DynamixelTwin:
             self.emulator = Emulator(self._servos, model=self._model, faults=self._faults, positions=self._positions)
             self._master, self._slave, self.port = _open_pty()
             self._stop_r, self._stop_w = os.pipe()
+            # The SDK busy-polls the port holding the GIL between short reads; a thread waiting
+            # for the GIL gets it only after the switch interval (5 ms by default), which was
+            # the reply tail in thread mode. A short interval while the twin runs.
+            self._switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch_interval, THREAD_SWITCH_INTERVAL))
             self._thread = threading.Thread(target=self._thread_main, name="dxl-emulator", daemon=True)
             self._thread.start()
         return self
 
     def _thread_main(self) -> None:
+        # Linux schedules threads one by one: this raises the emulator thread only.
+        self.emulator.scheduling = _raise_priority()
         try:
             _serve(self.emulator, self._master, [self._stop_r], lambda fd: False)
         finally:
@@ -769,6 +828,12 @@ class DynamixelTwin:
     def packets_seen(self) -> int:
         return self._call("packets_seen")
 
+    @property
+    def scheduling(self) -> str:
+        """How the emulator is scheduled: 'realtime' / 'nice' / 'default' (see `_raise_priority`;
+        in thread mode that of the emulator thread, with a short GIL switch interval)."""
+        return self._call("scheduling")
+
     def close(self) -> None:
         if self.port is None:
             return
@@ -790,6 +855,7 @@ class DynamixelTwin:
             self._thread.join(5)
             os.close(self._stop_r)
             os.close(self._stop_w)
+            sys.setswitchinterval(self._switch_interval)
         self.port = None
 
     def __enter__(self) -> "DynamixelTwin":
