@@ -564,6 +564,7 @@ def _serve(emu: Emulator, master: int, stop_fds: Sequence[int], on_control=None)
     delay does not hold back the answers to later instructions (on a real bus they interleave).
     """
     fds = [master, *stop_fds]
+    precise_timers = getattr(emu, "scheduling", "default") == "realtime"
     pending: list[tuple[float, int, bytes]] = []  # heap of (send at, sequence, bytes)
     seq = 0
     while True:
@@ -572,7 +573,9 @@ def _serve(emu: Emulator, master: int, stop_fds: Sequence[int], on_control=None)
             os.write(master, heapq.heappop(pending)[2])
         if pending:
             wait = pending[0][0] - now
-            if wait < 0.002:  # select() is too coarse for return delay times of microseconds
+            if precise_timers:  # real-time tasks have no timer slack: select() wakes on time
+                ready, _, _ = select.select(fds, [], [], wait)
+            elif wait < 0.002:  # otherwise select() is too coarse for microsecond return delays
                 ready, _, _ = select.select(fds, [], [], 0)
                 if not ready:
                     continue

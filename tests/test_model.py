@@ -42,7 +42,14 @@ def test_moment_arms_are_minus_length_gradient_along_the_coupling(model, bent):
     np.testing.assert_allclose(st.B, -dL.T, atol=1e-7)
 
 
-def test_knee_coupling_changes_vaslat_moment_arm(model):
+@pytest.fixture(scope="module")
+def exact():
+    """MuJoCo's own muscle paths (the fitted ones are checked against these in test_paths)."""
+    return Model(geometry="exact")
+
+
+def test_knee_coupling_changes_vaslat_moment_arm(exact):
+    model = exact
     q = model.posture_from_angles({})
     st = model.evaluate(q)
     i = model.muscle_names.index("vaslat_r")
@@ -62,7 +69,8 @@ def test_dependent_joints_satisfy_the_model_equality_constraints(model, bent):
     assert np.abs(d.efc_pos[: d.ne]).max() < 1e-12
 
 
-def test_hill_bounds_match_mujoco_actuator_force(model, bent):
+def test_hill_bounds_match_mujoco_actuator_force(exact, bent):
+    model = exact
     st = model.evaluate(bent)
     d = mujoco.MjData(model.m)
     d.qpos[:] = st.qpos
@@ -262,8 +270,8 @@ def test_trunk_muscles_hold_a_forward_lean(abdomen):
 
 
 def test_strength_factor_scales_every_muscle_in_the_mujoco_model_too(stand):
-    weak = Model(strength=0.5)
-    full = Model()
+    weak = Model(strength=0.5, geometry="exact")
+    full = Model(geometry="exact")
     np.testing.assert_allclose(weak.muscle.f0, 0.5 * full.muscle.f0)
     st = weak.evaluate(stand)
     d = mujoco.MjData(weak.m)

@@ -43,8 +43,11 @@ BUILTIN_MODELS = {
 # Trunk degrees of freedom, in the order they are reported; each positive direction is anatomical:
 # flexion = leaning forward, bending = toward the body's left, rotation = turning the chest left.
 TRUNK_MOTIONS = ("flexion", "bending", "rotation")
-GEOMETRIES = ("fitted", "exact")
-DEFAULT_GEOMETRY = "exact"
+GEOMETRIES = ("auto", "fitted", "exact")
+DEFAULT_GEOMETRY = "auto"
+# "auto" uses the fitted paths when their held-out accuracy is within these, else the exact ones.
+AUTO_LENGTH_RMS = 0.5e-3  # m
+AUTO_MOMENT_ARM_RMS = 1e-3  # m
 SIDES = ("r", "l")
 SIDE_NAMES = {"r": "right", "l": "left"}
 
@@ -216,20 +219,32 @@ class Model:
 
     @property
     def geometry(self) -> str:
-        """"fitted": muscle lengths, moment arms and their derivatives from the polynomial path
-        fit (muscleik.paths, cached on disk); "exact": MuJoCo's own path at every evaluation."""
+        """Muscle geometry in use. "fitted": lengths, moment arms and their derivatives from the
+        polynomial path fit (muscleik.paths, cached on disk); "exact": MuJoCo's own path at every
+        evaluation. Set "auto" (the default) for the fit when it is accurate enough
+        (AUTO_LENGTH_RMS, AUTO_MOMENT_ARM_RMS on held-out postures), else the exact paths;
+        `geometry_reason` says which and why."""
         return self._geometry
 
     @geometry.setter
     def geometry(self, value: str) -> None:
         if value not in GEOMETRIES:
             raise ModelError(f"geometry {value!r}: choose one of {', '.join(GEOMETRIES)}")
-        if value == "fitted" and self.path_fit is None:
-            from muscleik.paths import load_or_fit, model_hash
+        if value in ("fitted", "auto") and self.path_fit is None:
+            from muscleik.paths import load_or_fit
 
             if self._digest is None:
                 self._digest = self._geometry_digest
             self.path_fit, self.path_fit_source = load_or_fit(self, self._digest)
+        if value == "auto":
+            f = self.path_fit
+            ok = f.length_rms <= AUTO_LENGTH_RMS and f.moment_arm_rms <= AUTO_MOMENT_ARM_RMS
+            value = "fitted" if ok else "exact"
+            self.geometry_reason = (f"auto: path fit {f.length_rms * 1e3:.2f} mm length / {f.moment_arm_rms * 1e3:.2f} mm "
+                                    f"moment arm RMS (held out) {'within' if ok else 'beyond'} "
+                                    f"{AUTO_LENGTH_RMS * 1e3:g} / {AUTO_MOMENT_ARM_RMS * 1e3:g} mm")
+        else:
+            self.geometry_reason = "requested"
         self._geometry = value
 
     # ------------------------------------------------------------------ setup
