@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from muscleik.model import SIDES, Model
@@ -29,6 +30,7 @@ FLOOR_PERCENTILE = 5.0
 STANCE_BAND_M = 0.01  # frames whose lowest foot point is this close to the lowest: stance, for the floor
 OFF_TARGET_M = 1e-3  # a frame whose pelvis or toes miss their target by more is "off target"
 SEGMENT_TOLERANCE = 0.3  # a segment's length off the common scale by more than this: mislabelled
+FLOOR_CLEARANCE_M = 5e-4  # lowest foot point of a target; within the statics' contact tolerance (1 mm)
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,14 @@ class RetargetOptions:
     max_iter_first: int = 200
     plot: bool = True
     model: str | None = None  # built-in model name or XML path (None: the default); see `retarget`
+    treadmill_speed: float | None = None  # m/s; None: estimate the belt from the feet; 0: overground
+    grf: str | None = None  # force-plate file (.mot/.sto/.c3d): stance from the plates
+    grf_threshold: float = 20.0  # N, vertical force of a loaded plate
+    cutoff_hz: float = 6.0  # low-pass of the postures before the inverse dynamics
+    dynamics: bool = True  # muscle forces from the clip's inverse dynamics (timed input)
+    residual_force: float = 1.0  # N and N·m: root residuals priced like OpenSim's 1 N actuators
+    reference: str | None = None  # OpenSim IK .mot of the same clip: joint-angle comparison
+    video: bool = True
 
 
 @dataclass
@@ -68,6 +78,14 @@ class Prepared:
     unit_scale: str
     size_scale: float
     segment_ratios: dict = field(default_factory=dict)
+    stance_source: str = "kinematic"
+    belt_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s, model world
+    plates: object = None  # ForcePlates at the clip's frames in the model world (overground frame)
+
+    @property
+    def flight(self) -> np.ndarray:
+        """(T,) frames with neither foot in contact."""
+        return ~(self.contact["r"] | self.contact["l"])
 
     @property
     def n_frames(self) -> int:
@@ -110,7 +128,8 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
     held = np.any([clip.held.get(n, np.zeros(clip.n_frames, bool)) for n in need], axis=0)
     filled = np.any([clip.filled.get(n, np.zeros(clip.n_frames, bool)) for n in need], axis=0)
     L = model_landmarks(model, q_ref, mapping)
-    st = model.evaluate(q_ref, bodies=("pelvis", "toes_r", "toes_l") + tuple(s.body for s in mapping.soft))
+    st = model.evaluate(q_ref, bodies=("pelvis", "toes_r", "toes_l", "calcn_r", "calcn_l")
+                        + tuple(s.body for s in mapping.soft if not s.body.startswith("calcn_")))
     up = np.array([0.0, 0.0, 1.0])
 
     # --- labels: the pelvis must point up; left markers must be on the left of the heading
@@ -138,9 +157,15 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
         lm.append(m_)
     lc, lm = np.array(lc), np.array(lm)
     s = float(lm.sum() / lc.sum()) if opts.fit and lc.size else 1.0
+    s_segments = s
+    if opts.fit and mapping.legs and good.any():
+        s = leg_scale(model, q_ref, mapping, pts, good)
     for (a, b), c, m_ in zip(mapping.segments, lc, lm):
         ratios[f"{a}-{b}"] = float(m_ / (s * c)) if c > 0 else float("inf")
-    bad = [k for k, r in ratios.items() if not abs(r - 1.0) <= SEGMENT_TOLERANCE]
+    if s != s_segments:  # the leg scale decides; the segments still catch mislabelled markers
+        ratios = {k: r * s_segments / s for k, r in ratios.items()}
+        ratios["legs"] = s / s_segments
+    bad = [k for k, r in ratios.items() if k != "legs" and not abs(r * (s / s_segments) - 1.0) <= SEGMENT_TOLERANCE]
     if bad and opts.fit:
         raise MocapError(f"{clip.source}: segment lengths {', '.join(bad)} disagree with the others by more "
                          f"than {SEGMENT_TOLERANCE:.0%} (model/clip after scaling: "
@@ -162,6 +187,19 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
     P = {n: s * (p - c_from) @ H.T + c_to for n, p in pts.items()}
     Rw = {j: H @ R for j, R in rots.items()}
 
+    # --- stance (before the treadmill shift: speeds relative to the belt), then a treadmill clip
+    # is carried into the ground's frame (positions − belt velocity × t): the stance foot stands
+    # still, the body progresses; accelerations, and so the dynamics, are unchanged.
+    stance, plates = _stance(clip, mapping, P, L, opts, A, s, c_from, H, c_to)
+    if np.any(stance.belt_velocity):
+        shift = np.outer(clip.times, stance.belt_velocity)
+        P = {n: p - shift for n, p in P.items()}
+        if plates is not None:
+            from muscleik.retarget.grf import ForcePlates, Plate
+
+            plates = ForcePlates(plates.source, plates.times, tuple(
+                Plate(pl.name, pl.force, pl.point - shift, pl.torque) for pl in plates.plates))
+
     def transfer(spec, body):
         """Clip frame per frame composed with the model's constant frame->body transform."""
         Oc, Rc = build_frames(spec, P, Rw, up)
@@ -174,13 +212,20 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
     toes, frames_c = {}, {"pelvis": None}
     for side in SIDES:
         pos, mat, Rc = transfer(mapping.feet[side].frame, f"toes_{side}")
-        # the IK keeps every foot point above the floor and the toes pose exact: a toes target
-        # that would put a toes contact point below z = 0 is raised, or the step is infeasible
-        tid = model.m.body(f"toes_{side}").id
-        local = np.array([c.local for c in model.contacts if c.body == tid])
-        if len(local):
-            low = np.min(np.einsum("tij,kj->tki", mat, local)[:, :, 2], axis=1) + pos[:, 2]
-            pos[:, 2] += np.maximum(0.0, -low)
+        mat = toes_on_floor(model, side, pos, mat, q_ref)
+        # the IK keeps every foot point above the floor and the toes pose exact: a foot target
+        # that would put a contact point of the toes or of the heel bone (carried on the same
+        # foot frame) below z = 0 is raised, or the step is infeasible
+        low = np.full(len(pos), np.inf)
+        for body, (bp, bm) in ((f"toes_{side}", (pos, mat)),
+                               (f"calcn_{side}", transfer(mapping.feet[side].frame, f"calcn_{side}")[:2])):
+            bid = model.m.body(body).id
+            local = np.array([c.local for c in model.contacts if c.body == bid])
+            if len(local):
+                low = np.minimum(low, np.min(np.einsum("tij,kj->tki", bm, local)[:, :, 2], axis=1) + bp[:, 2])
+        # raised to FLOOR_CLEARANCE_M, not to 0: the IK's floor rows are linear, and a target
+        # point exactly on the floor is then out of reach of a turning foot by second-order terms
+        pos[:, 2] += np.maximum(0.0, FLOOR_CLEARANCE_M - np.where(np.isfinite(low), low, FLOOR_CLEARANCE_M))
         toes[side] = (pos, mat)
         frames_c[f"foot_{side}"] = Rc
     soft = {}
@@ -195,16 +240,116 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
             off = Rm_.T @ (st.body_pos[sp.body] - L[sp.point])
             soft[sp.body] = P[sp.point] + Rc @ off
 
-    contact = {}
-    dt = 1.0 / clip.rate
+    return Prepared(clip, mapping, clip.times, pelvis_pos, pelvis_mat, toes, soft, P, stance.contact, held, filled,
+                    clip.units, s, ratios, stance.source, stance.belt_velocity, plates)
+
+
+# The clip's most extended leg (heel strike in walking, knee nearly straight) is made this
+# fraction of the model's straight leg: the feet are hard IK targets, a frame out of the model's
+# reach stops the tracking. 0.995 ≈ the reach lost to 6° of knee flexion.
+LEG_REACH = 0.995
+
+
+def leg_scale(model: Model, q_ref: np.ndarray, mapping: Mapping, pts: dict, good: np.ndarray) -> float:
+    """Clip → model scale from leg length: hip centre to the map's `legs` marker (heel), its
+    maximum over the clip `LEG_REACH` × the model's with the knee straight and the ankle neutral.
+
+    The hip centre is not a marker: it is the model's hip centre carried on the clip's pelvis
+    frame (its offset from the pelvis markers is the model's, not scaled), so the clip length at
+    scale s is |s (O − heel) + R t| and s is found by root bracketing. Pelvis width and foot
+    length (the segments) say little about leg length, and a leg scaled too long must bend its
+    knee to fit: a crouched stance.
+    """
+    from scipy.optimize import brentq
+
+    up = np.array([0.0, 0.0, 1.0])
+    O, R = build_frames(mapping.pelvis, pts, None, up)
+    L0 = model_landmarks(model, q_ref, mapping)
+    Om, Rm = build_frames(mapping.pelvis, L0, None, up)
+    ang = {n: 0.0 for n in model.joint_names}
+    straight = model.posture_from_angles(ang, root=q_ref[: model.nq_root])
+    Ls = model_landmarks(model, straight, mapping)
+    st = model.evaluate(straight, bodies=tuple(f"femur_{s}" for s in mapping.legs))
+    st0 = model.evaluate(q_ref, bodies=tuple(f"femur_{s}" for s in mapping.legs))
+    terms, target = [], 0.0
+    for side, heel in mapping.legs.items():
+        t = Rm.T @ (st0.body_pos[f"femur_{side}"] - Om)  # hip centre in the pelvis frame (m)
+        terms.append((O[good] - pts[heel][good], np.einsum("tij,j->ti", R[good], t)))
+        target += float(np.linalg.norm(st.body_pos[f"femur_{side}"] - Ls[heel])) / len(mapping.legs)
+
+    def excess(s: float) -> float:
+        return max(float(np.linalg.norm(s * d + r, axis=1).max()) for d, r in terms) - LEG_REACH * target
+
+    try:
+        return float(brentq(excess, 0.2, 5.0, xtol=1e-6))
+    except ValueError:
+        raise MocapError(f"{mapping.source}: legs: no scale in 0.2–5 makes the clip's legs the model's length "
+                         "(check the heel markers named in `legs` and the clip's units)") from None
+
+
+def _stance(clip, mapping, P, L, opts, A, s, c_from, H, c_to):
+    """Stance per foot (`stance.Stance`) and, with `opts.grf`, the plates in the model world."""
+    from muscleik.retarget.stance import Stance, kinematic_stance, lowest_point
+
+    low, heights = {}, {}
     for side in SIDES:
         f = mapping.feet[side]
-        h = np.minimum(P[f.heel][:, 2], P[f.toe][:, 2]) - min(L[f.heel][2], L[f.toe][2])
-        mid = 0.5 * (P[f.heel] + P[f.toe])
-        v = np.gradient(mid[:, :2], dt, axis=0) if clip.n_frames > 1 else np.zeros((1, 2))
-        contact[side] = (h < opts.contact_height) & (np.linalg.norm(v, axis=1) < opts.contact_speed)
-    return Prepared(clip, mapping, clip.times, pelvis_pos, pelvis_mat, toes, soft, P, contact, held, filled,
-                    clip.units, s, ratios)
+        low[side] = lowest_point(P[f.heel], P[f.toe])
+        heights[side] = low[side][:, 2] - min(L[f.heel][2], L[f.toe][2])
+    kin = kinematic_stance(low, heights, clip.rate, contact_height=opts.contact_height,
+                           contact_speed=opts.contact_speed, treadmill_speed=opts.treadmill_speed)
+    if not opts.grf:
+        return kin, None
+    from muscleik.retarget.grf import read_grf, stance_from_plates
+
+    raw = read_grf(opts.grf)
+    times = clip.t0 + clip.times
+    try:
+        at = raw.resample(times)
+    except MocapError as e:
+        raise MocapError(f"{e} [clip {clip.source}]") from None
+    M = H @ A  # lab axes -> model world axes
+    plates = at.transformed(M, s, c_to - s * (c_from @ H.T))
+    feet = {side: 0.5 * (P[mapping.feet[side].heel] + P[mapping.feet[side].toe]) for side in SIDES}
+    contact = stance_from_plates(plates, feet, np.array([0.0, 0.0, 1.0]), opts.grf_threshold)
+    return Stance(contact, "grf", kin.belt_velocity), plates
+
+
+MTP_GRID = np.linspace(-0.5, 0.5, 41)  # rad: toes angles tried to keep a lifted heel's toes flat
+
+
+def toes_on_floor(model: Model, side: str, pos: np.ndarray, mat: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """Toes orientations (T, 3, 3) for toes targets `pos`, `mat` that carry the whole foot as one
+    rigid frame (heel and toe markers): where that frame tips the toes nose-down (heel off,
+    push-off), the toes turn about the mtp axis, by the smallest angle from the reference
+    posture's, until their tips are no lower than the ball of the foot, as the subject's toes
+    stay flat on the floor while the heel rises. (The OpenSim tutorial marker sets put every foot
+    marker on the heel bone: they cannot see the toes.)"""
+    from scipy.spatial.transform import Rotation
+
+    m = model.m
+    jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"mtp_angle_{side}")
+    bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"toes_{side}")
+    if jid < 0 or bid < 0 or np.any(m.jnt_pos[jid] != 0):
+        return mat
+    tips = np.array([c.local for c in model.contacts if c.body == bid and c.kind == "toe"])
+    ball = np.array([c.local for c in model.contacts if c.body == bid and c.kind == "mth"])
+    if not len(tips) or not len(ball):
+        return mat
+    q0 = model.joint_angles(q_ref).get(f"mtp_angle_{side}", 0.0)
+    lo, hi = m.jnt_range[jid] if m.jnt_limited[jid] else (-np.inf, np.inf)
+    grid = MTP_GRID[(MTP_GRID + q0 >= lo) & (MTP_GRID + q0 <= hi)]
+    Rg = Rotation.from_rotvec(np.outer(grid, m.jnt_axis[jid])).as_matrix()  # (G, 3, 3) toes-local turn
+    zt = np.einsum("tj,gjl,kl->tgk", mat[:, 2, :], Rg, tips).min(axis=2)  # (T, G) relative to the toes origin
+    zb = np.einsum("tj,gjl,kl->tgk", mat[:, 2, :], Rg, ball).min(axis=2)
+    ok = zt >= zb - 1e-4
+    zero = int(np.argmin(np.abs(grid)))
+    out = mat.copy()
+    for t in np.flatnonzero(~ok[:, zero]):
+        cand = np.flatnonzero(ok[t])
+        g = cand[np.argmin(np.abs(grid[cand]))] if len(cand) else int(np.argmax(zt[t] - zb[t]))
+        out[t] = mat[t] @ Rg[g]
+    return out
 
 
 # =========================================================================== progress
@@ -247,6 +392,8 @@ class RetargetResult:
     criterion: str
     model: Model
     q_ref: np.ndarray
+    dynamics: "DynamicsResult | None" = None
+    reference: dict | None = None  # joint -> {"rmse_deg", "offset_deg", "raw_rmse_deg", "frames"}
 
     def summary(self) -> dict:
         p = self.prepared
@@ -270,7 +417,38 @@ class RetargetResult:
         for k in ("knee", "ankle"):
             if f"{k}_r_m" in e:
                 out[f"{k}_rmse_m"] = rms(np.concatenate([e[f"{k}_r_m"], e[f"{k}_l_m"]]))
+        out["stance_source"] = p.stance_source
+        out["treadmill_speed_m_s"] = float(np.linalg.norm(p.belt_velocity))
+        out["flight_frames"] = int(p.flight.sum())
+        d = self.dynamics
+        if d is not None:
+            out["residual_force_rms_n"] = rms(np.linalg.norm(d.residual_force, axis=1))
+            out["residual_moment_rms_nm"] = rms(np.linalg.norm(d.residual_moment, axis=1))
+            out["residual_force_rms_xyz_n"] = [rms(d.residual_force[:, i]) for i in range(3)]
+            out["residual_moment_rms_xyz_nm"] = [rms(d.residual_moment[:, i]) for i in range(3)]
+            out["residual_force_peak_n"] = float(np.linalg.norm(d.residual_force, axis=1).max())
+            out["body_weight_n"] = float(self.model.body_mass * 9.81)
+            out["cutoff_hz"] = d.cutoff_hz
+        if self.reference:
+            for joint, r in self.reference.items():
+                out[f"{joint}_rmse_deg"] = r["rmse_deg"]
+                out[f"{joint}_offset_deg"] = r["offset_deg"]
+                out[f"{joint}_raw_rmse_deg"] = r["raw_rmse_deg"]
+            out["reference_frames"] = max(r["frames"] for r in self.reference.values())
         return out
+
+
+@dataclass
+class DynamicsResult:
+    """Per-frame inverse dynamics of the retargeted motion and the muscle statics it needs."""
+
+    demand: np.ndarray  # (T, n) M q̈ + c, N / N·m
+    forces: np.ndarray  # (T, m) muscle forces, N
+    feasible: np.ndarray  # (T,)
+    residual_force: np.ndarray  # (T, 3) N, world
+    residual_moment: np.ndarray  # (T, 3) N·m, world, about the pelvis origin
+    contact_force: np.ndarray  # (T, 2, 3) N: summed ground force per foot (r, l)
+    cutoff_hz: float | None
 
 
 def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -280,9 +458,12 @@ def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
 
 def retarget(clip: Clip | str | Path, model: Model | None = None, opts: RetargetOptions = RetargetOptions(),
              progress: bool = False) -> RetargetResult:
-    """Retarget a clip (object or path) onto the model; `progress` draws a bar on stderr."""
-    from muscleik.ik import IK, IKConfig
+    """Retarget a clip (object or path) onto the model; `progress` draws a bar on stderr.
 
+    A clip is timed input: balance is dynamic (no COM-over-polygon rule; see `make_ik`), and with
+    `opts.dynamics` the muscle forces come from the clip's own inverse dynamics afterwards
+    (`dynamic_statics`), with root residuals reported.
+    """
     if not isinstance(clip, Clip):
         clip = read_clip(clip, scale=opts.scale)
     mapping = load_mapping(opts.map or default_mapping_for(clip))
@@ -290,11 +471,19 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
     q_ref = model.standing_posture()
     prep = prepare(clip, mapping, model, q_ref, opts)
     goals = prep.goals(opts.soft)
-    ik = IK(model, IKConfig(criterion=opts.criterion), q0=q_ref)
+    ik = make_ik(model, opts.criterion, q_ref, dynamic=opts.dynamics)
     bar = Progress(len(goals), clip.name, progress)
     t0 = time.perf_counter()
-    ik.solve(goals[0], max_iter=opts.max_iter_first)  # from the reference posture to frame 0
-    states = ik.track(goals, progress=bar)
+    for g in approach_goals(model, q_ref, goals[0]):  # from the reference posture to frame 0
+        ik.solve(g, max_iter=APPROACH_ITER)
+    ik.solve(goals[0], max_iter=opts.max_iter_first)
+    states = []
+    for k, g in enumerate(goals):
+        if k:
+            for h in between_goals(goals[k - 1], g):
+                ik.solve(h, max_iter=BETWEEN_ITER)
+        states.append(ik.solve(g))
+        bar(k)
     solve_s = time.perf_counter() - t0
 
     T = len(states)
@@ -324,8 +513,193 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
                     for side in SIDES:
                         n = sided[kind][side]
                         err[f"{kind}_{side}_m"][k] = np.linalg.norm(Lk[n] - prep.points[n][k])
+    dynres = None
+    if opts.dynamics and T >= 3:
+        dynres = dynamic_statics(model, prep, q, cutoff_hz=opts.cutoff_hz, residual_force=opts.residual_force)
+        forces, feasible = dynres.forces, dynres.feasible
+    reference = compare_reference(model, prep, q, opts.reference) if opts.reference else None
     return RetargetResult(prep, q, [s.status for s in states], forces, feasible, err, solve_s,
-                          opts.criterion, model, q_ref)
+                          opts.criterion, model, q_ref, dynres, reference)
+
+
+# =========================================================================== IK driving
+APPROACH_STEPS = 40  # goals from the reference posture to the first frame
+APPROACH_ITER = 20
+APPROACH_LIFT_M = 0.05  # feet lifted mid-way so they do not scrape the floor
+BETWEEN_MOVE_M = 0.02  # a target moving (m) or turning (rad, BETWEEN_TURN_RAD) more between frames
+BETWEEN_TURN_RAD = 0.05  # gets intermediate goals
+BETWEEN_ITER = 10
+
+
+def make_ik(model: Model, criterion: str, q_ref: np.ndarray, dynamic: bool):
+    """The IK for a clip. `dynamic`: timed input, balance by the dynamics, not by the COM over the
+    support polygon (single support and flight have no static balance). Uses the IK's own
+    `balance="dynamic"` where it has one; otherwise an IK without the support-polygon rows whose
+    balance-only statuses ("COM ... outside the support polygon") are replaced by the tracking
+    verdict."""
+    from muscleik.ik import IK, IKConfig
+
+    if not dynamic:
+        return IK(model, IKConfig(criterion=criterion), q0=q_ref)
+    if "balance" in getattr(IKConfig, "__dataclass_fields__", {}):
+        return IK(model, IKConfig(criterion=criterion, balance="dynamic"), q0=q_ref)
+    return _dynamic_ik_class()(model, IKConfig(criterion=criterion), q0=q_ref)
+
+
+def _rebalanced_status(st) -> str:
+    if not st.status.startswith("COM ") or "outside the support polygon" not in st.status:
+        return st.status
+    if st.pelvis_error > 1e-3:
+        return f"pelvis task not met ({st.pelvis_error * 1000:.1f} mm short)"
+    if st.toe_drift > 1e-3:
+        return f"toes off target ({st.toe_drift * 1000:.1f} mm)"
+    return "ok"
+
+
+def _dynamic_ik_class():
+    from muscleik.ik import IK, SupportPolygon
+
+    class DynamicBalanceIK(IK):
+        """IK without the support-polygon rows (see `make_ik`)."""
+
+        def constraints(self):
+            return [c for c in super().constraints() if not isinstance(c, SupportPolygon)]
+
+        def solve(self, target, max_iter: int = 40, tol: float = 2e-4):
+            st = super().solve(target, max_iter=max_iter, tol=tol)
+            st.status = _rebalanced_status(st)
+            return st
+
+    return DynamicBalanceIK
+
+
+def _lerp_pose(p0, R0, p1, R1, u: float):
+    from scipy.spatial.transform import Rotation, Slerp
+
+    return p0 + u * (p1 - p0), Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([R0, R1])))([u]).as_matrix()[0]
+
+
+def approach_goals(model: Model, q_ref: np.ndarray, goal, n: int = APPROACH_STEPS) -> list:
+    """Goals from the reference posture to `goal`: the IK's steps are small (trust region, hard
+    toes tasks reached within each step), so a first frame far from standing is approached."""
+    from muscleik.ik import Goal
+
+    st = model.evaluate(q_ref, bodies=("pelvis", "toes_r", "toes_l"))
+    out = []
+    for k in range(1, n + 1):
+        u = k / n
+        pp, pR = _lerp_pose(st.body_pos["pelvis"], st.body_mat["pelvis"], goal.pelvis, goal.pelvis_mat, u)
+        feet = {}
+        for s in SIDES:
+            fp, fR = _lerp_pose(st.body_pos[f"toes_{s}"], st.body_mat[f"toes_{s}"], *goal.feet[s], u)
+            feet[s] = (fp + np.array([0.0, 0.0, APPROACH_LIFT_M * math.sin(math.pi * u)]), fR)
+        out.append(Goal(pp, pR, feet, None))
+    return out
+
+
+def between_goals(a, b, max_move: float = BETWEEN_MOVE_M) -> list:
+    """Intermediate goals from `a` to `b` (both excluded) so that no target moves more than
+    `max_move` per goal: a swing foot moves up to 7 cm per frame at 60 Hz."""
+    from muscleik.ik import Goal
+
+    d = max([float(np.linalg.norm(a.pelvis - b.pelvis))] + [float(np.linalg.norm(a.feet[s][0] - b.feet[s][0]))
+                                                            for s in SIDES])
+    turn = max([_rot_angle(a.pelvis_mat, b.pelvis_mat)] + [_rot_angle(a.feet[s][1], b.feet[s][1]) for s in SIDES])
+    n = int(math.ceil(max(d / max_move, turn / BETWEEN_TURN_RAD)))
+    out = []
+    for k in range(1, n):
+        u = k / n
+        pp, pR = _lerp_pose(a.pelvis, a.pelvis_mat, b.pelvis, b.pelvis_mat, u)
+        feet = {s: _lerp_pose(*a.feet[s], *b.feet[s], u) for s in SIDES}
+        seg = {n_: (a.segments[n_][0] + u * (b.segments[n_][0] - a.segments[n_][0]), None)
+               for n_ in (a.segments or {})} or None
+        out.append(Goal(pp, pR, feet, seg))
+    return out
+
+
+# =========================================================================== dynamics
+STANCE_CONTACT_Z = 0.01  # m: points of a stance foot this close to its lowest point carry its force
+
+
+def dynamic_statics(model: Model, prep: Prepared, q: np.ndarray, *, cutoff_hz: float | None = 6.0,
+                    residual_force: float = 1.0) -> DynamicsResult:
+    """Muscle forces frame by frame from the motion's inverse dynamics: B f + J_cᵀλ + r =
+    M q̈ + c − τ_g, contacts only at the feet in stance (none in flight), root residuals r priced
+    like OpenSim's residual actuators of optimal force `residual_force` (N, N·m) against the
+    muscles' activations (our muscle cost is (f/A)² with A = f0/max f0)."""
+    from muscleik import dynamics as dyn
+    from muscleik.statics import Statics
+
+    mo, D = dyn.demand(model, q, prep.clip.rate, cutoff_hz)
+    statics = Statics(model, "contact")
+    w = residual_force / float(model.muscle.f0.max())
+    T = len(q)
+    nm = len(model.muscle_names)
+    forces = np.full((T, nm), np.nan)
+    feasible = np.zeros(T, bool)
+    rf, rm = np.zeros((T, 3)), np.zeros((T, 3))
+    cf = np.zeros((T, 2, 3))
+    side_of = np.array([c.side for c in model.contacts])
+    for k in range(T):
+        st = model.evaluate(mo.q[k])
+        # a stance foot bears on its lowest points (within STANCE_CONTACT_Z of its lowest one),
+        # wherever the tracking left it: the floor height comes from markers, not from the plates
+        mask = np.zeros(len(side_of), bool)
+        for s in SIDES:
+            if prep.contact[s][k]:
+                z = np.where(side_of == s, st.contact_pos[:, 2], np.inf)
+                mask |= z <= z.min() + STANCE_CONTACT_Z
+        res = statics.solve(st, mask, demand=D[k], residual_weight=(w, w))
+        feasible[k] = res.feasible
+        forces[k] = res.forces
+        rf[k], rm[k] = res.residual_force, res.residual_moment
+        for j, s in enumerate(SIDES):
+            cf[k, j] = res.contact_forces[side_of == s].sum(axis=0)
+    return DynamicsResult(D, forces, feasible, rf, rm, cf, cutoff_hz)
+
+
+# =========================================================================== reference
+REFERENCE_JOINTS = ("hip_flexion", "knee_angle", "ankle_angle")
+
+
+def compare_reference(model: Model, prep: Prepared, q: np.ndarray, path: str | Path) -> dict:
+    """Joint angles against a reference .mot of the same clip (OpenSim IK, degrees or radians as
+    its header says), on the clip's own time base. Per joint (both sides pooled): RMS difference
+    after removing the constant offset (the mean difference, reported: marker placement and the
+    models' different zero postures), and the raw RMS. Knee flexion is negative in some OpenSim
+    models (gait2392, gait10dof): a reference knee mostly below zero is sign-flipped."""
+    from muscleik.retarget.storage import read_storage
+
+    ref = read_storage(path)
+    if not ref.has("time"):
+        raise MocapError(f"{path}: reference has no 'time' column")
+    t = prep.clip.t0 + prep.times
+    inside = (t >= ref.time[0] - 1e-6) & (t <= ref.time[-1] + 1e-6)
+    if inside.sum() < 3:
+        raise MocapError(f"{path}: reference covers {ref.time[0]:.3f}–{ref.time[-1]:.3f} s, the clip "
+                         f"{t[0]:.3f}–{t[-1]:.3f} s: no common frames")
+    k = 1.0 if ref.in_degrees else math.degrees(1.0)
+    out = {}
+    for joint in REFERENCE_JOINTS:
+        diffs = []
+        for s in SIDES:
+            name = f"{joint}_{s}"
+            if not ref.has(name) or name not in model.index:
+                continue
+            r = np.interp(t[inside], ref.time, ref.column(name)) * k
+            if joint == "knee_angle" and np.median(r) < 0:
+                r = -r
+            col = model.nq_root + model.index[name] - model.n_root
+            diffs.append(np.degrees(q[inside, col]) - r)
+        if not diffs:
+            continue
+        dd = np.concatenate(diffs)
+        off = float(dd.mean())
+        out[joint.replace("_angle", "")] = {"rmse_deg": float(np.sqrt(np.mean((dd - off) ** 2))), "offset_deg": off,
+                                            "raw_rmse_deg": float(np.sqrt(np.mean(dd**2))), "frames": int(inside.sum())}
+    if not out:
+        raise MocapError(f"{path}: reference has none of the columns {', '.join(j + '_r' for j in REFERENCE_JOINTS)}")
+    return out
 
 
 # =========================================================================== outputs

@@ -5,7 +5,8 @@ A map is YAML (shipped ones in ``configs/retarget/``)::
     name: plug_in_gait
     kind: markers                  # markers | skeleton
     axes: {up: +z, forward: +x}    # the clip's up and forward axes (forward is re-aligned anyway)
-    landmarks: {LASI: ASI_l, ...}  # clip name -> model point: a site, "body:NAME" or a list (mean)
+    landmarks: {LASI: ASI_l, ...}  # clip name -> model point: a site, "body:NAME", a point on a
+                                   # body {body: calcn_r, at: [x, y, z]} (m, body axes), or a list (mean)
     pelvis:                        # a frame: origin = mean of points; axes from point differences
       origin: [LASI, RASI, LPSI, RPSI]
       primary: [y, [LASI, LPSI], [RASI, RPSI]]     # axis, mean of these minus mean of those
@@ -14,6 +15,7 @@ A map is YAML (shipped ones in ``configs/retarget/``)::
     knees: {l: LKNE, r: RKNE}
     ankles: {l: LANK, r: RANK}
     segments: [[LASI, LKNE], ...]  # point pairs whose lengths scale the clip to the model
+    legs: {r: RHEE, l: LHEE}       # optional: scale by leg length, hip centre to these markers
     pairs: [[LASI, RASI], ...]     # left/right pairs checked for swapped labels
     soft: {calcn_l: {point: LHEE, frame: foot_l}}   # soft IK targets of body origins
 
@@ -89,6 +91,7 @@ class Mapping:
     knees: dict[str, str] = field(default_factory=dict)
     ankles: dict[str, str] = field(default_factory=dict)
     segments: tuple[tuple[str, str], ...] = ()
+    legs: dict = field(default_factory=dict)  # side -> marker: leg length from the hip centre
     pairs: tuple[tuple[str, str], ...] = ()
     soft: tuple[SoftSpec, ...] = ()
     source: str = "<map>"
@@ -99,7 +102,7 @@ class Mapping:
         for f in self.feet.values():
             names |= f.frame.names() | {f.heel, f.toe}
         names |= set(self.knees.values()) | set(self.ankles.values())
-        names |= {a for s in self.segments for a in s} | {s.point for s in self.soft}
+        names |= {a for s in self.segments for a in s} | {s.point for s in self.soft} | set(self.legs.values())
         return sorted(names)
 
     def axes_matrix(self) -> np.ndarray:
@@ -138,6 +141,19 @@ def _names(v: Any, src: str, key: str) -> tuple[str, ...]:
     if not isinstance(v, list) or not v or not all(isinstance(x, str) for x in v):
         raise _fail(src, key, f"expected a name or a list of names, got {v!r}")
     return tuple(v)
+
+
+def _landmark(v: Any, src: str, key: str) -> tuple[str, ...]:
+    """A model point: site name(s), "body:NAME", or {body: NAME, at: [x, y, z]} (a marker's place
+    on a body in its own axes, m, as OpenSim marker sets give it), encoded "body:NAME@x,y,z"."""
+    if isinstance(v, dict):
+        if set(v) != {"body", "at"} or not isinstance(v["body"], str):
+            raise _fail(src, key, f"expected {{body: NAME, at: [x, y, z]}}, got {v!r}")
+        at = v["at"]
+        if not (isinstance(at, list) and len(at) == 3 and all(isinstance(a, (int, float)) for a in at)):
+            raise _fail(src, f"{key}.at", f"expected three numbers (m), got {at!r}")
+        return (f"body:{v['body']}@{at[0]:.6g},{at[1]:.6g},{at[2]:.6g}",)
+    return _names(v, src, key)
 
 
 def _axis_vec(v: Any, src: str, key: str) -> np.ndarray:
@@ -186,7 +202,7 @@ def parse_mapping(d: Any, src: str = "<map>") -> Mapping:
     if not isinstance(d, dict):
         raise _fail(src, "", "expected a mapping at the top level")
     known = {"name", "description", "kind", "axes", "landmarks", "pelvis", "feet", "knees", "ankles",
-             "segments", "pairs", "soft"}
+             "segments", "legs", "pairs", "soft"}
     extra = set(d) - known
     if extra:
         raise _fail(src, sorted(extra)[0], "unknown key")
@@ -201,7 +217,7 @@ def parse_mapping(d: Any, src: str = "<map>") -> Mapping:
         raise _fail(src, "axes", "up and forward must be different axes")
     if not isinstance(d["landmarks"], dict):
         raise _fail(src, "landmarks", "expected clip name: model point")
-    lms = {str(k): _names(v, src, f"landmarks.{k}") for k, v in d["landmarks"].items()}
+    lms = {str(k): _landmark(v, src, f"landmarks.{k}") for k, v in d["landmarks"].items()}
     pelvis = _frame(d["pelvis"], src, "pelvis")
     feet = {}
     if not isinstance(d["feet"], dict) or set(d["feet"]) != set(SIDES):
@@ -212,7 +228,7 @@ def parse_mapping(d: Any, src: str = "<map>") -> Mapping:
         frame = _frame({k: v for k, v in fd.items() if k not in ("heel", "toe")}, src, f"feet.{s}")
         feet[s] = FootSpec(frame, str(fd["heel"]), str(fd["toe"]))
     sided = {}
-    for key in ("knees", "ankles"):
+    for key in ("knees", "ankles", "legs"):
         v = d.get(key, {})
         if not isinstance(v, dict) or set(v) - set(SIDES):
             raise _fail(src, key, "expected {r: NAME, l: NAME}")
@@ -233,7 +249,7 @@ def parse_mapping(d: Any, src: str = "<map>") -> Mapping:
             raise _fail(src, f"soft.{body}.frame", f"expected pelvis, foot_r, foot_l or world, got {fr!r}")
         soft.append(SoftSpec(str(body), str(sd["point"]), fr))
     m = Mapping(str(d.get("name", Path(src).stem)), d["kind"], up, fwd, lms, pelvis, feet,
-                sided["knees"], sided["ankles"], pair_list("segments"), pair_list("pairs"), tuple(soft), src)
+                sided["knees"], sided["ankles"], pair_list("segments"), sided["legs"], pair_list("pairs"), tuple(soft), src)
     unmapped = [n for n in m.required() if n not in lms]
     if unmapped:
         raise _fail(src, "landmarks", f"no model point for {', '.join(unmapped)}")
@@ -311,10 +327,12 @@ def model_landmarks(model, q: np.ndarray, mapping: Mapping) -> dict[str, np.ndar
         ps = []
         for r in refs:
             if r.startswith("body:"):
-                bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, r[5:])
+                body, _, at = r[5:].partition("@")
+                bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
                 if bid < 0:
-                    raise MapError(f"{mapping.source}: landmarks.{name}: the model has no body {r[5:]!r}")
-                ps.append(d.xpos[bid].copy())
+                    raise MapError(f"{mapping.source}: landmarks.{name}: the model has no body {body!r}")
+                off = np.array([float(a) for a in at.split(",")]) if at else np.zeros(3)
+                ps.append(d.xpos[bid] + d.xmat[bid].reshape(3, 3) @ off)
             else:
                 sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, r)
                 if sid < 0:

@@ -1,0 +1,47 @@
+name: opensim_gait2392
+description: >
+  OpenSim's gait2392 / gait10dof tutorial marker set (R.ASIS, L.ASIS, V.Sacral, thigh and shank
+  clusters, R.Heel, R.Midfoot.Sup, R.Midfoot.Lat, R.Toe.Tip, ...), as in the OpenSim example
+  walks and Hamner's running trials. No knee or ankle markers: the knee follows from the pelvis
+  and foot poses. Lab axes as OpenSim writes them: y up, x the walking direction. Model points are
+  the marker places of OpenSim's gait2392 scale marker set, on MyoLeg's bodies (which keep
+  OpenSim's body axes: x forward, y up, z right), so the heel marker sits above and behind the
+  heel bone as on the subject.
+kind: markers
+axes: {up: +y, forward: +x}
+landmarks:
+  R.ASIS: {body: pelvis, at: [0.02, 0.03, 0.128]}
+  L.ASIS: {body: pelvis, at: [0.02, 0.03, -0.128]}
+  V.Sacral: {body: pelvis, at: [-0.16, 0.04, 0.0]}
+  R.Heel: {body: calcn_r, at: [-0.02, 0.02, 0.0]}
+  R.Midfoot.Sup: {body: calcn_r, at: [0.13, 0.03, -0.03]}
+  R.Midfoot.Lat: {body: calcn_r, at: [0.10, 0.02, 0.04]}
+  R.Toe.Tip: {body: calcn_r, at: [0.26, 0.005, 0.0]}
+  L.Heel: {body: calcn_l, at: [-0.02, 0.02, 0.0]}
+  L.Midfoot.Sup: {body: calcn_l, at: [0.13, 0.03, 0.03]}
+  L.Midfoot.Lat: {body: calcn_l, at: [0.10, 0.02, -0.04]}
+  L.Toe.Tip: {body: calcn_l, at: [0.26, 0.005, 0.0]}
+pelvis:
+  origin: [R.ASIS, L.ASIS, V.Sacral]
+  primary: [y, [L.ASIS], [R.ASIS]]
+  secondary: [x, [R.ASIS, L.ASIS], [V.Sacral]]
+feet:
+  r: {origin: [R.Heel], primary: [x, [R.Toe.Tip], [R.Heel]], secondary: [z, world], heel: R.Heel, toe: R.Toe.Tip}
+  l: {origin: [L.Heel], primary: [x, [L.Toe.Tip], [L.Heel]], secondary: [z, world], heel: L.Heel, toe: L.Toe.Tip}
+segments:          # pairs on one rigid segment
+  - [R.ASIS, L.ASIS]
+  - [R.ASIS, V.Sacral]
+  - [L.ASIS, V.Sacral]
+  - [R.Heel, R.Toe.Tip]
+  - [L.Heel, L.Toe.Tip]
+  - [R.Heel, R.Midfoot.Lat]
+  - [L.Heel, L.Midfoot.Lat]
+pairs:
+  - [L.ASIS, R.ASIS]
+  - [L.Heel, R.Heel]
+  - [L.Toe.Tip, R.Toe.Tip]
+  - [L.Midfoot.Lat, R.Midfoot.Lat]
+soft:
+  calcn_l: {point: L.Heel, frame: foot_l}
+  calcn_r: {point: R.Heel, frame: foot_r}
+legs: {r: R.Heel, l: L.Heel}   # scale by leg length (hip centre to heel marker), not pelvis/foot size
