@@ -25,9 +25,11 @@ pelvis:
   origin: [R.ASIS, L.ASIS, V.Sacral]
   primary: [y, [L.ASIS], [R.ASIS]]
   secondary: [x, [R.ASIS, L.ASIS], [V.Sacral]]
-feet:
-  r: {origin: [R.Heel], primary: [x, [R.Toe.Tip], [R.Heel]], secondary: [z, world], heel: R.Heel, toe: R.Toe.Tip}
-  l: {origin: [L.Heel], primary: [x, [L.Toe.Tip], [L.Heel]], secondary: [z, world], heel: L.Heel, toe: L.Toe.Tip}
+feet:              # the heel bone's frame: heel to midfoot (the toe tip is on the toes, which bend)
+  r: {origin: [R.Heel], primary: [x, [R.Midfoot.Sup, R.Midfoot.Lat], [R.Heel]], secondary: [z, world],
+      heel: R.Heel, toe: R.Toe.Tip}
+  l: {origin: [L.Heel], primary: [x, [L.Midfoot.Sup, L.Midfoot.Lat], [L.Heel]], secondary: [z, world],
+      heel: L.Heel, toe: L.Toe.Tip}
 segments:          # pairs on one rigid segment
   - [R.ASIS, L.ASIS]
   - [R.ASIS, V.Sacral]
@@ -44,4 +46,4 @@ pairs:
 soft:
   calcn_l: {point: L.Heel, frame: foot_l}
   calcn_r: {point: R.Heel, frame: foot_r}
-legs: {r: R.Heel, l: L.Heel}   # scale by leg length (hip centre to heel marker), not pelvis/foot size
+legs: {r: R.Heel, l: L.Heel}   # scale by leg length (hip to ankle centre), not by pelvis or foot size

@@ -17,8 +17,22 @@ import muscleik.retarget.source  # noqa: F401
 def register(sub) -> None:
     p = sub.add_parser("retarget", help="retarget BVH / C3D / TRC clips to the model's leg postures")
     p.add_argument("clip", help="a .bvh, .trc or .c3d file, or a folder of them (batch)")
-    p.add_argument("-o", "--out", required=True, metavar="OUTDIR", help="output folder (one sub-folder per clip)")
-    p.add_argument("--map", default=None, help="map name (plug_in_gait, bvh_common) or YAML path; default by clip kind")
+    p.add_argument("-o", "--out", default=None, metavar="OUTDIR", help="output folder (one sub-folder per clip)")
+    p.add_argument("--map", default=None,
+                   help="map name (plug_in_gait, opensim_gait2392, bvh_common) or YAML path; default by clip kind")
+    p.add_argument("--check-map", default=None, metavar="MAP",
+                   help="only check MAP against the clip: markers used, missing and unused (no retargeting)")
+    p.add_argument("--grf", default=None, metavar="FILE",
+                   help="force plates (.mot/.sto external loads or .c3d): stance from the plates")
+    p.add_argument("--grf-threshold", type=float, default=20.0, metavar="N", help="loaded-plate force (default 20 N)")
+    p.add_argument("--treadmill-speed", type=float, default=None, metavar="M_S",
+                   help="belt speed (m/s; 0: overground); default: estimated from the feet")
+    p.add_argument("--reference", default=None, metavar="FILE",
+                   help="OpenSim IK .mot of the same clip: hip, knee and ankle angles compared in summary.json")
+    p.add_argument("--cutoff", type=float, default=6.0, metavar="HZ",
+                   help="low-pass cut-off of the postures before the inverse dynamics (default 6 Hz)")
+    p.add_argument("--no-dynamics", action="store_true", help="no inverse dynamics (static muscle forces)")
+    p.add_argument("--no-video", action="store_true", help="do not write the video of the result")
     p.add_argument("--criterion", choices=("muscle", "min_norm"), default="muscle")
     p.add_argument("--model", default=None, metavar="NAME|PATH",
                    help="musculoskeletal model: myolegs (default), myolegs_abdomen, or a MuJoCo XML path")
@@ -35,7 +49,31 @@ def _options(args):
     from muscleik.retarget.core import RetargetOptions
 
     return RetargetOptions(map=args.map, criterion=args.criterion, scale=args.scale, fit=not args.no_fit,
-                           plot=not args.no_plot, model=args.model)
+                           plot=not args.no_plot, model=args.model, grf=args.grf, grf_threshold=args.grf_threshold,
+                           treadmill_speed=args.treadmill_speed, reference=args.reference, cutoff_hz=args.cutoff,
+                           dynamics=not args.no_dynamics, video=not args.no_video)
+
+
+def cmd_check_map(args) -> int:
+    from muscleik.retarget.mapping import check_map
+    from muscleik.retarget.readers import MocapError, read_clip
+
+    try:
+        report = check_map(args.check_map, read_clip(args.clip, scale=args.scale))
+    except (MocapError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"map {report['map']} on {report['clip']}:")
+        print(f"  used ({len(report['used'])}): {', '.join(report['used']) or '-'}")
+        print(f"  missing ({len(report['missing'])}): {', '.join(report['missing']) or '-'}")
+        print(f"  unused ({len(report['unused'])}): {', '.join(report['unused']) or '-'}")
+        if report["empty"]:
+            print(f"  present but never valid: {', '.join(report['empty'])}")
+        print("  ok" if report["ok"] else "  NOT usable: " + report["problem"])
+    return 0 if report["ok"] else 1
 
 
 def _scheduler_reachable(address: str, timeout_s: float = 3.0) -> str | None:
@@ -71,6 +109,11 @@ def _check_args(args) -> str | None:
 def cmd_retarget(args) -> int:
     from muscleik.retarget.readers import MocapError
 
+    if args.check_map:
+        return cmd_check_map(args)
+    if not args.out:
+        print("error: retarget needs -o OUTDIR (or --check-map MAP)", file=sys.stderr)
+        return 2
     problem = _check_args(args)
     if problem:
         print(f"error: {problem}", file=sys.stderr)
@@ -107,7 +150,7 @@ def cmd_retarget(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     outdir = output_dir(args.out, src)
-    summary = write_outputs(result, outdir, plot=opts.plot)
+    summary = write_outputs(result, outdir, plot=opts.plot, video=opts.video)
     summary["outputs"] = str(outdir)
     if args.json:
         print(dumps(summary))
@@ -116,5 +159,12 @@ def cmd_retarget(args) -> int:
               f"{summary['criterion']})")
         print(f"pelvis RMSE {1000 * summary['pelvis_rmse_m']:.2f} mm, foot RMSE {1000 * summary['foot_rmse_m']:.2f} mm, "
               f"{summary['frames_flagged']} frames flagged, {summary['frames_not_ok']} frames not ok")
+        st = summary["stance_fraction"]
+        print(f"stance ({summary['stance_source']}): right {100 * st['r']:.0f} %, left {100 * st['l']:.0f} %, "
+              f"{summary['flight_frames']} flight frames")
+        if "residual_force_rms_n" in summary:
+            print(f"root residuals RMS {summary['residual_force_rms_n']:.1f} N, {summary['residual_moment_rms_nm']:.1f} N·m")
+        if "knee_rmse_deg" in summary:
+            print(f"knee vs reference {summary['knee_rmse_deg']:.1f}° RMS after a {summary['knee_offset_deg']:+.1f}° offset")
         print(f"outputs in {outdir}")
     return 0

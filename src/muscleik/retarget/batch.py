@@ -53,7 +53,7 @@ def retarget_job(clip: str, outdir: str, options: dict) -> dict:
         if tmp.exists():
             shutil.rmtree(tmp)
         result = retarget(clip, model, opts)
-        summary = write_outputs(result, tmp, plot=opts.plot)
+        summary = write_outputs(result, tmp, plot=opts.plot, video=opts.video)
         if final.exists():  # an unfinished earlier attempt (no summary): replace it
             shutil.rmtree(final)
         os.replace(tmp, final)

@@ -246,36 +246,39 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
 
 # The clip's most extended leg (heel strike in walking, knee nearly straight) is made this
 # fraction of the model's straight leg: the feet are hard IK targets, a frame out of the model's
-# reach stops the tracking. 0.995 ≈ the reach lost to 6° of knee flexion.
-LEG_REACH = 0.995
+# reach stops the tracking. 0.999 ≈ the reach lost to 5° of knee flexion.
+LEG_REACH = 0.999
 
 
 def leg_scale(model: Model, q_ref: np.ndarray, mapping: Mapping, pts: dict, good: np.ndarray) -> float:
-    """Clip → model scale from leg length: hip centre to the map's `legs` marker (heel), its
-    maximum over the clip `LEG_REACH` × the model's with the knee straight and the ankle neutral.
+    """Clip → model scale from leg length: hip centre to ankle centre, its maximum over the clip
+    `LEG_REACH` × the model's with the knee straight.
 
-    The hip centre is not a marker: it is the model's hip centre carried on the clip's pelvis
-    frame (its offset from the pelvis markers is the model's, not scaled), so the clip length at
-    scale s is |s (O − heel) + R t| and s is found by root bracketing. Pelvis width and foot
-    length (the segments) say little about leg length, and a leg scaled too long must bend its
-    knee to fit: a crouched stance.
+    Neither centre is a marker: the hip centre is the model's carried on the clip's pelvis frame,
+    the ankle centre (talus origin) the model's carried on the clip's foot frame (offsets in the
+    model's size, not scaled), so the clip length at scale s is |s (O_p − O_f) + R_p t_h − R_f t_a|
+    and s is found by root bracketing. Measuring to the ankle centre keeps the ankle angle out of
+    it. Pelvis width and foot length (the segments) say little about leg length, and a leg scaled
+    too long must bend its knee to fit: a crouched stance.
     """
     from scipy.optimize import brentq
 
     up = np.array([0.0, 0.0, 1.0])
-    O, R = build_frames(mapping.pelvis, pts, None, up)
+    Op, Rp = build_frames(mapping.pelvis, pts, None, up)
     L0 = model_landmarks(model, q_ref, mapping)
-    Om, Rm = build_frames(mapping.pelvis, L0, None, up)
-    ang = {n: 0.0 for n in model.joint_names}
-    straight = model.posture_from_angles(ang, root=q_ref[: model.nq_root])
-    Ls = model_landmarks(model, straight, mapping)
-    st = model.evaluate(straight, bodies=tuple(f"femur_{s}" for s in mapping.legs))
-    st0 = model.evaluate(q_ref, bodies=tuple(f"femur_{s}" for s in mapping.legs))
+    Opm, Rpm = build_frames(mapping.pelvis, L0, None, up)
+    straight = model.posture_from_angles({n: 0.0 for n in model.joint_names}, root=q_ref[: model.nq_root])
+    bodies = tuple(f"{b}_{s}" for s in mapping.legs for b in ("femur", "talus"))
+    st = model.evaluate(straight, bodies=bodies)
+    st0 = model.evaluate(q_ref, bodies=bodies)
     terms, target = [], 0.0
-    for side, heel in mapping.legs.items():
-        t = Rm.T @ (st0.body_pos[f"femur_{side}"] - Om)  # hip centre in the pelvis frame (m)
-        terms.append((O[good] - pts[heel][good], np.einsum("tij,j->ti", R[good], t)))
-        target += float(np.linalg.norm(st.body_pos[f"femur_{side}"] - Ls[heel])) / len(mapping.legs)
+    for side in mapping.legs:
+        Of, Rf = build_frames(mapping.feet[side].frame, pts, None, up)
+        Ofm, Rfm = build_frames(mapping.feet[side].frame, L0, None, up)
+        th = Rpm.T @ (st0.body_pos[f"femur_{side}"] - Opm)  # hip centre in the pelvis frame (m)
+        ta = Rfm.T @ (st0.body_pos[f"talus_{side}"] - Ofm)  # ankle centre in the foot frame (m)
+        terms.append((Op[good] - Of[good], np.einsum("tij,j->ti", Rp[good], th) - np.einsum("tij,j->ti", Rf[good], ta)))
+        target += float(np.linalg.norm(st.body_pos[f"femur_{side}"] - st.body_pos[f"talus_{side}"])) / len(mapping.legs)
 
     def excess(s: float) -> float:
         return max(float(np.linalg.norm(s * d + r, axis=1).max()) for d, r in terms) - LEG_REACH * target
@@ -284,7 +287,7 @@ def leg_scale(model: Model, q_ref: np.ndarray, mapping: Mapping, pts: dict, good
         return float(brentq(excess, 0.2, 5.0, xtol=1e-6))
     except ValueError:
         raise MocapError(f"{mapping.source}: legs: no scale in 0.2–5 makes the clip's legs the model's length "
-                         "(check the heel markers named in `legs` and the clip's units)") from None
+                         "(check the foot and pelvis markers and the clip's units)") from None
 
 
 def _stance(clip, mapping, P, L, opts, A, s, c_from, H, c_to):
@@ -316,6 +319,8 @@ def _stance(clip, mapping, P, L, opts, A, s, c_from, H, c_to):
 
 
 MTP_GRID = np.linspace(-0.5, 0.5, 41)  # rad: toes angles tried to keep a lifted heel's toes flat
+TOES_FLAT_BELOW_M = (0.03, 0.06)  # toes kept flat when their lowest point is below the first height,
+# not at all above the second (swing), blended in between
 
 
 def toes_on_floor(model: Model, side: str, pos: np.ndarray, mat: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
@@ -344,11 +349,15 @@ def toes_on_floor(model: Model, side: str, pos: np.ndarray, mat: np.ndarray, q_r
     zb = np.einsum("tj,gjl,kl->tgk", mat[:, 2, :], Rg, ball).min(axis=2)
     ok = zt >= zb - 1e-4
     zero = int(np.argmin(np.abs(grid)))
+    low = pos[:, 2] + np.minimum(zt[:, zero], zb[:, zero])  # lowest toes point of the rigid foot (m)
+    a, b = TOES_FLAT_BELOW_M
+    weight = np.clip((b - low) / (b - a), 0.0, 1.0)
     out = mat.copy()
-    for t in np.flatnonzero(~ok[:, zero]):
+    axis = m.jnt_axis[jid]
+    for t in np.flatnonzero(~ok[:, zero] & (weight > 0)):
         cand = np.flatnonzero(ok[t])
         g = cand[np.argmin(np.abs(grid[cand]))] if len(cand) else int(np.argmax(zt[t] - zb[t]))
-        out[t] = mat[t] @ Rg[g]
+        out[t] = mat[t] @ Rotation.from_rotvec(axis * grid[g] * weight[t]).as_matrix()
     return out
 
 
@@ -471,7 +480,7 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
     q_ref = model.standing_posture()
     prep = prepare(clip, mapping, model, q_ref, opts)
     goals = prep.goals(opts.soft)
-    ik = make_ik(model, opts.criterion, q_ref, dynamic=opts.dynamics)
+    ik = make_ik(model, opts.criterion, q_ref, dynamic=True)  # a clip is timed input
     bar = Progress(len(goals), clip.name, progress)
     t0 = time.perf_counter()
     for g in approach_goals(model, q_ref, goals[0]):  # from the reference posture to frame 0
@@ -482,7 +491,14 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
         if k:
             for h in between_goals(goals[k - 1], g):
                 ik.solve(h, max_iter=BETWEEN_ITER)
-        states.append(ik.solve(g))
+        st = ik.solve(g)
+        if st.pelvis_error > RECOVER_M or st.toe_drift > RECOVER_M:
+            # lost (a target out of reach): approach the goal again from where the IK is
+            n = int(min(APPROACH_STEPS, math.ceil(max(st.pelvis_error, st.toe_drift) / BETWEEN_MOVE_M)))
+            for h in approach_goals(model, ik.q, g, n):
+                ik.solve(h, max_iter=BETWEEN_ITER)
+            st = ik.solve(g)
+        states.append(st)
         bar(k)
     solve_s = time.perf_counter() - t0
 
@@ -529,6 +545,8 @@ APPROACH_LIFT_M = 0.05  # feet lifted mid-way so they do not scrape the floor
 BETWEEN_MOVE_M = 0.02  # a target moving (m) or turning (rad, BETWEEN_TURN_RAD) more between frames
 BETWEEN_TURN_RAD = 0.05  # gets intermediate goals
 BETWEEN_ITER = 10
+IK_JOINT_LIMITS = True  # the model's joint ranges stay on (without them the running clip tracks, with absurd ankles)
+RECOVER_M = 0.02  # a frame left this far off its targets is approached again from the current posture
 
 
 def make_ik(model: Model, criterion: str, q_ref: np.ndarray, dynamic: bool):
@@ -543,7 +561,7 @@ def make_ik(model: Model, criterion: str, q_ref: np.ndarray, dynamic: bool):
         return IK(model, IKConfig(criterion=criterion), q0=q_ref)
     if "balance" in getattr(IKConfig, "__dataclass_fields__", {}):
         return IK(model, IKConfig(criterion=criterion, balance="dynamic"), q0=q_ref)
-    return _dynamic_ik_class()(model, IKConfig(criterion=criterion), q0=q_ref)
+    return _dynamic_ik_class()(model, IKConfig(criterion=criterion, joint_limits=IK_JOINT_LIMITS), q0=q_ref)
 
 
 def _rebalanced_status(st) -> str:
@@ -746,8 +764,9 @@ def read_mot(path: str | Path) -> tuple[dict, list[str], np.ndarray]:
     return header, cols, data
 
 
-def write_outputs(result: RetargetResult, outdir: str | Path, plot: bool = True) -> dict:
-    """coordinates.csv, angles.mot, muscle_forces.csv, tracking.csv, retarget.png, summary.json."""
+def write_outputs(result: RetargetResult, outdir: str | Path, plot: bool = True, video: bool = False) -> dict:
+    """coordinates.csv, angles.mot, muscle_forces.csv, tracking.csv, residuals.csv (with the
+    dynamics), retarget.png, retarget.gif (`video`), summary.json."""
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     model, p = result.model, result.prepared
@@ -770,10 +789,28 @@ def write_outputs(result: RetargetResult, outdir: str | Path, plot: bool = True)
         w.writerow(["time_s"] + ekeys + ["flagged"])
         for k in range(p.n_frames):
             w.writerow([f"{p.times[k]:.6f}"] + [f"{result.errors[e][k]:.6g}" for e in ekeys] + [int(p.flagged[k])])
+    d = result.dynamics
+    if d is not None:
+        with open(out / "residuals.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["time_s", "residual_fx_N", "residual_fy_N", "residual_fz_N", "residual_mx_Nm", "residual_my_Nm",
+                        "residual_mz_Nm", "ground_r_fx_N", "ground_r_fy_N", "ground_r_fz_N", "ground_l_fx_N",
+                        "ground_l_fy_N", "ground_l_fz_N", "stance_r", "stance_l"])
+            for k in range(p.n_frames):
+                w.writerow([f"{p.times[k]:.6f}"] + [f"{v:.6g}" for v in (*d.residual_force[k], *d.residual_moment[k],
+                                                                          *d.contact_force[k].ravel())]
+                           + [int(p.contact["r"][k]), int(p.contact["l"][k])])
     write_mot(out / "angles.mot", result)
     summary = result.summary()
     if plot:
         plot_result(result, out / "retarget.png")
+    if video:
+        from muscleik.retarget.video import VideoError, write_video
+
+        try:
+            summary["video"] = str(write_video(result, out / "retarget.gif"))
+        except VideoError as e:
+            summary["video_error"] = str(e)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 

@@ -283,7 +283,32 @@ def load_mapping(spec: str | Path) -> Mapping:
 
 
 def default_mapping_for(clip: Clip) -> str:
-    return "bvh_common" if clip.kind == "skeleton" else "plug_in_gait"
+    """A shipped map whose required points the clip has (skeletons: bvh_common; marker clips:
+    the first marker map that fits, Plug-in Gait when none does, so its error names the gaps)."""
+    if clip.kind == "skeleton":
+        return "bvh_common"
+    for name in ("plug_in_gait", "opensim_gait2392"):
+        if all(n in clip.points for n in load_mapping(name).required()):
+            return name
+    return "plug_in_gait"
+
+
+def check_map(spec: str | Path, clip: Clip) -> dict:
+    """Which of the clip's points a map uses, which it needs but the clip lacks, which it leaves
+    unused, and whether the map can retarget the clip (`ok`, else `problem`)."""
+    m = load_mapping(spec)
+    need = m.required()
+    used = [n for n in need if n in clip.points]
+    missing = [n for n in need if n not in clip.points]
+    unused = sorted(n for n in clip.points if n not in need)
+    empty = [n for n in used if not np.isfinite(clip.points[n]).any()]
+    problem = ""
+    try:
+        m.check_clip(clip)
+    except MocapError as e:
+        problem = str(e)
+    return {"map": m.name, "map_source": m.source, "clip": clip.source, "used": used, "missing": missing,
+            "unused": unused, "empty": empty, "ok": not problem, "problem": problem}
 
 
 # =========================================================================== frames

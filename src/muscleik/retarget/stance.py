@@ -46,10 +46,12 @@ def lowest_point(heel: np.ndarray, toe: np.ndarray) -> np.ndarray:
     return np.where((heel[:, 2] <= toe[:, 2])[:, None], heel, toe)
 
 
-def estimate_belt(feet: dict, heights: dict, rate: float, contact_height: float) -> np.ndarray:
-    """(3,) belt velocity: median horizontal velocity of the lowest foot point over the frames
-    where the lower foot is within `contact_height` of the floor. feet: side -> (T, 3) lowest
-    point of each foot; heights: side -> (T,) its height above its standing height (m)."""
+def estimate_belt(feet: dict, heights: dict, rate: float, contact_height: float,
+                  heading: np.ndarray = np.array([1.0, 0.0, 0.0])) -> np.ndarray:
+    """(3,) belt velocity: median velocity along `heading` of the lowest foot point over the
+    frames where the lower foot is within `contact_height` of the floor (a belt runs along one
+    axis; the feet's sideways motion is the subject's). feet: side -> (T, 3) lowest point of each
+    foot; heights: side -> (T,) its height above its standing height (m)."""
     sides = list(feet)
     h = np.array([heights[s] for s in sides])
     lower = np.argmin(h, axis=0)
@@ -59,8 +61,9 @@ def estimate_belt(feet: dict, heights: dict, rate: float, contact_height: float)
     near = h[lower, np.arange(T)] < contact_height
     if near.sum() < 3:
         return np.zeros(3)
-    med = np.median(vt[near], axis=0)
-    return np.array([med[0], med[1], 0.0])
+    hd = np.array([heading[0], heading[1]]) / max(float(np.hypot(heading[0], heading[1])), 1e-12)
+    along = float(np.median(vt[near] @ hd))
+    return np.array([along * hd[0], along * hd[1], 0.0])
 
 
 def kinematic_stance(feet: dict, heights: dict, rate: float, *, contact_height: float, contact_speed: float,
@@ -68,7 +71,7 @@ def kinematic_stance(feet: dict, heights: dict, rate: float, *, contact_height: 
     """Stance per foot from marker kinematics (see module docstring). `treadmill_speed`: None to
     estimate the belt, 0 for overground, > 0 a belt of that speed moving against `heading`."""
     if treadmill_speed is None:
-        belt = estimate_belt(feet, heights, rate, contact_height)
+        belt = estimate_belt(feet, heights, rate, contact_height, heading)
         if np.linalg.norm(belt) < TREADMILL_MIN_SPEED:
             belt = np.zeros(3)
     else:

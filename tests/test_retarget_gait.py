@@ -1,0 +1,213 @@
+"""Retargeting real gait: stance from plates and from kinematics (treadmills included), flight
+phases, bad input, and a real treadmill walk end to end (files in tests/data, see its README).
+
+Oracles: stance and flight against the raw force-plate columns thresholded here; the treadmill
+rule against synthetic feet with a known belt speed; joint angles against OpenSim's own IK of the
+same walk.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from muscleik.model import Model
+from muscleik.retarget import MocapError, RetargetOptions, load_mapping, prepare, read_clip, retarget, write_outputs
+from muscleik.retarget.mapping import check_map
+from muscleik.retarget.stance import kinematic_stance
+from muscleik.retarget.storage import read_storage
+
+DATA = Path(__file__).parent / "data"
+WALK, WALK_GRF, WALK_IK = DATA / "gait2392_walk.trc", DATA / "gait2392_walk_grf.mot", DATA / "gait2392_walk_ik.mot"
+RUN, RUN_GRF = DATA / "hamner_run_excerpt.trc", DATA / "hamner_run_grf_excerpt.mot"
+MAP = "opensim_gait2392"
+
+
+@pytest.fixture(scope="module")
+def model():
+    return Model()
+
+
+def _prepare(model, clip, **kw):
+    return prepare(read_clip(clip), load_mapping(MAP), model, model.standing_posture(), RetargetOptions(map=MAP, **kw))
+
+
+def _raw_vertical(path, clip_path):
+    """Vertical force (file's y) of each plate at the clip's frames, straight from the columns."""
+    st, clip = read_storage(path), read_clip(clip_path)
+    t = clip.t0 + clip.times
+    return [np.interp(t, st.time, st.column(c)) for c in ("ground_force_vy", "1_ground_force_vy")]
+
+
+# ------------------------------------------------------------------ kinematic stance, treadmill
+def _synthetic_treadmill(belt: float, rate=100.0, cycle=1.0, duty=0.6, seconds=4.0):
+    """Feet of a walker on a belt moving at `belt` m/s backwards: in stance a foot is on the floor
+    and moves with the belt; in swing it rises 8 cm and comes forward. Right and left half a
+    cycle apart. Returns (feet, heights, stance truth)."""
+    t = np.arange(int(seconds * rate)) / rate
+    feet, heights, truth = {}, {}, {}
+    for side, phase0 in (("r", 0.0), ("l", 0.5)):
+        ph = (t / cycle + phase0) % 1.0
+        stance = ph < duty
+        step = belt * duty * cycle  # distance the belt carries the foot during stance
+        x = np.where(stance, step / 2 - belt * ph * cycle, -step / 2 + step * (ph - duty) / (1 - duty))
+        z = np.where(stance, 0.0, 0.08 * np.sin(np.pi * (ph - duty) / (1 - duty)))
+        y = np.full_like(t, -0.1 if side == "r" else 0.1)
+        feet[side] = np.stack([x, y, z], axis=1)
+        heights[side] = z
+        truth[side] = stance
+    return feet, heights, truth
+
+
+def test_treadmill_stance_with_a_known_belt_speed():
+    belt = 1.3
+    feet, heights, truth = _synthetic_treadmill(belt)
+    est = kinematic_stance(feet, heights, 100.0, contact_height=0.03, contact_speed=0.35)
+    assert est.source == "kinematic-treadmill"
+    assert est.belt_velocity[0] == pytest.approx(-belt, abs=0.02) and abs(est.belt_velocity[1]) < 1e-9
+    given = kinematic_stance(feet, heights, 100.0, contact_height=0.03, contact_speed=0.35, treadmill_speed=belt)
+    for st in (est, given):
+        for s in ("r", "l"):
+            assert np.mean(st.contact[s] == truth[s]) > 0.97
+            assert st.contact[s].mean() == pytest.approx(0.6, abs=0.03)
+    # judged against the lab floor instead of the belt, the stance foot "moves": stance is lost
+    overground = kinematic_stance(feet, heights, 100.0, contact_height=0.03, contact_speed=0.35, treadmill_speed=0.0)
+    assert overground.source == "kinematic" and overground.contact["r"].mean() < 0.1
+
+
+def test_overground_feet_give_no_belt():
+    feet, heights, truth = _synthetic_treadmill(1.3)
+    # the same gait seen overground: add the body's progression, stance feet stand still
+    t = np.arange(len(heights["r"])) / 100.0
+    over = {s: f + np.outer(1.3 * t, [1.0, 0.0, 0.0]) for s, f in feet.items()}
+    st = kinematic_stance(over, heights, 100.0, contact_height=0.03, contact_speed=0.35)
+    assert st.source == "kinematic" and not np.any(st.belt_velocity)
+    assert np.mean(st.contact["l"] == truth["l"]) > 0.97
+
+
+def test_real_treadmill_walk_kinematic_stance_matches_the_plates(model):
+    kin = _prepare(model, WALK)
+    grf = _prepare(model, WALK, grf=str(WALK_GRF))
+    assert kin.stance_source == "kinematic-treadmill" and grf.stance_source == "grf"
+    assert 0.9 < np.linalg.norm(kin.belt_velocity) < 1.4  # the belt of this trial (m/s)
+    for s in ("r", "l"):
+        assert 0.5 < kin.contact[s].mean() < 0.7
+        assert np.mean(kin.contact[s] == grf.contact[s]) > 0.85
+
+
+# ------------------------------------------------------------------ plates, flight
+def test_grf_stance_follows_the_threshold(model):
+    p = _prepare(model, WALK, grf=str(WALK_GRF))
+    fr, fl = _raw_vertical(WALK_GRF, WALK)
+    # on this treadmill each plate is one belt, and each belt carries one foot
+    both = np.array([fr > 20.0, fl > 20.0])
+    got = np.array([p.contact["r"], p.contact["l"]])
+    assert np.array_equal(np.sort(got.sum(axis=0)), np.sort(both.sum(axis=0)))
+    assert np.array_equal(got.any(axis=0), both.any(axis=0))
+    for s in ("r", "l"):
+        assert 0.55 <= p.contact[s].mean() <= 0.67  # walking: about 60 % stance per foot
+    high = _prepare(model, WALK, grf=str(WALK_GRF), grf_threshold=400.0)
+    assert high.contact["r"].sum() < p.contact["r"].sum()
+
+
+def test_running_flight_phases_are_recognised(model):
+    p = _prepare(model, RUN, grf=str(RUN_GRF))
+    fr, fl = _raw_vertical(RUN_GRF, RUN)
+    flight = (fr <= 20.0) & (fl <= 20.0)
+    assert flight.sum() >= 20  # Hamner's 2.5 s of running: several flights
+    np.testing.assert_array_equal(p.flight, flight)
+    for s in ("r", "l"):
+        assert 0.25 < p.contact[s].mean() < 0.5  # running: stance well under half the cycle
+
+
+# ------------------------------------------------------------------ bad input
+def test_grf_file_not_covering_the_clip(model, tmp_path):
+    lines = WALK_GRF.read_text().splitlines()
+    end = next(i for i, ln in enumerate(lines) if ln.strip().startswith("endheader"))
+    short = tmp_path / "short_grf.mot"
+    short.write_text("\n".join(lines[: end + 2 + 60]) + "\n")  # the first second only
+    with pytest.raises(MocapError, match=r"short_grf.mot: the forces cover 0.000–0.983 s, the clip 0.000–2.500 s"):
+        _prepare(model, WALK, grf=str(short))
+
+
+def test_map_naming_markers_the_clip_lacks(model):
+    clip = read_clip(DATA / "rajagopal_walk_excerpt.trc")
+    with pytest.raises(MocapError, match=r"missing markers L.Midfoot.Lat, .*V.Sacral required by map 'opensim_gait2392'"):
+        prepare(clip, load_mapping(MAP), model)
+    rep = check_map(MAP, clip)
+    assert not rep["ok"] and "V.Sacral" in rep["missing"] and "R.Heel" in rep["used"] and "R.Knee" in rep["unused"]
+    ok = check_map(MAP, read_clip(WALK))
+    assert ok["ok"] and not ok["missing"] and len(ok["used"]) == 11 and len(ok["unused"]) == 30
+
+
+def test_the_default_map_is_found_from_the_markers():
+    from muscleik.retarget.mapping import default_mapping_for
+
+    assert default_mapping_for(read_clip(WALK)) == "opensim_gait2392"
+
+
+# ------------------------------------------------------------------ a real walk end to end
+@pytest.fixture(scope="module")
+def walk(model):
+    opts = RetargetOptions(criterion="min_norm", grf=str(WALK_GRF), reference=str(WALK_IK))
+    return retarget(WALK, model, opts)
+
+
+def test_real_walk_is_tracked_with_plausible_stance(walk):
+    s = walk.summary()
+    assert s["map"] == MAP and s["frames"] == 151
+    assert s["pelvis_rmse_m"] <= 0.02 and s["foot_rmse_m"] <= 0.02 and s["frames_not_ok"] == 0
+    assert s["stance_source"] == "grf" and s["flight_frames"] == 0
+    assert 0.55 <= s["stance_fraction"]["r"] <= 0.67 and 0.55 <= s["stance_fraction"]["l"] <= 0.67
+
+
+def test_real_walk_residuals_are_reported_and_moderate(walk):
+    s = walk.summary()
+    w = s["body_weight_n"]
+    # gait-lab residuals of a scaled model are a few % of body weight; a rigid-torso model that is
+    # not the subject has more (fore-aft and lateral), but nowhere near the weight itself
+    assert 0 < s["residual_force_rms_n"] < 0.1 * w
+    assert 0 < s["residual_moment_rms_nm"] < 60.0
+    d = walk.dynamics
+    assert d.feasible.mean() > 0.95
+    # the ground carries the body: vertical ground force over the clip ≈ weight on average
+    assert np.mean(d.contact_force[:, :, 2].sum(axis=1)) == pytest.approx(w, rel=0.1)
+
+
+def test_real_walk_joint_angles_against_opensim(walk):
+    """Hip, knee and ankle flexion against OpenSim's IK of the same walk. The offset removed is
+    reported; the shape must agree (figures in docs/retarget.md)."""
+    s = walk.summary()
+    for j in ("hip_flexion", "knee", "ankle"):
+        assert f"{j}_rmse_deg" in s and f"{j}_offset_deg" in s
+    assert s["hip_flexion_rmse_deg"] < 7.0 and s["ankle_rmse_deg"] < 7.0
+    assert s["knee_rmse_deg"] < 11.0  # the knee misses the 5° goal: see docs/retarget.md
+    assert s["reference_frames"] == 151
+
+
+def test_real_walk_outputs(walk, tmp_path):
+    summary = write_outputs(walk, tmp_path, plot=False)
+    assert (tmp_path / "residuals.csv").is_file() and (tmp_path / "summary.json").is_file()
+    rows = (tmp_path / "residuals.csv").read_text().splitlines()
+    assert len(rows) == 152 and rows[0].startswith("time_s,residual_fx_N")
+    assert summary["stance_source"] == "grf"
+
+
+def test_video_of_a_short_clip(model, tmp_path):
+    from muscleik.retarget.video import VideoError, write_video
+
+    clip = read_clip(WALK)
+    for k in clip.points:
+        clip.points[k] = clip.points[k][:12]
+        clip.held[k], clip.filled[k] = clip.held[k][:12], clip.filled[k][:12]
+    res = retarget(clip, model, RetargetOptions(criterion="min_norm", dynamics=False))
+    try:
+        path = write_video(res, tmp_path / "v.gif", fps=20.0, size=(160, 120))
+    except VideoError as e:
+        pytest.skip(str(e))
+    from PIL import Image
+
+    im = Image.open(path)
+    assert im.n_frames == 4 and im.size == (160, 120)
