@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, str] = {
     "loop_200hz_tick_ms": "muscleik.benchmarks.bench_loop:loop_200hz_tick_ms",
     "loop_500hz_tick_ms": "muscleik.benchmarks.bench_loop:loop_500hz_tick_ms",
     "retarget_fps": "muscleik.benchmarks.bench_retarget:retarget_fps",
+    "retarget_walk_fps": "muscleik.benchmarks.bench_retarget:retarget_walk_fps",
     "ik_step_abdomen_ms": "muscleik.benchmarks.bench_abdomen:ik_step_abdomen_ms",
     "path_fit_length_rms_mm": "muscleik.benchmarks.bench_core:path_fit_length_rms_mm",
     "path_fit_moment_arm_rms_mm": "muscleik.benchmarks.bench_core:path_fit_moment_arm_rms_mm",

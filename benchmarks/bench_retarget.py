@@ -1,4 +1,5 @@
-"""Offline retargeting speed: frames per second on a generated marker clip (a slow squat, 100 Hz).
+"""Offline retargeting speed: frames per second on a generated marker clip (a slow squat, 100 Hz),
+and on a real walk (`retarget_walk_fps`, the committed OpenSim example treadmill walk).
 
 The clip's markers are the model's own sites at postures between standing and a squat, written
 as a TRC file and read back, so the whole path (reader, map, scaling, goals, IK track) is timed.
@@ -76,3 +77,52 @@ def retarget_fps() -> dict:
         "target_fps": 500.0, "frames_not_ok": sm["frames_not_ok"], "criterion": "muscle",
         "clip": f"generated squat, {N_FRAMES} frames at {RATE_HZ:g} Hz, plug_in_gait markers",
     }
+
+
+def _walk_clip() -> tuple[Path, Path]:
+    """The committed real walk (OpenSim's gait2392 example, treadmill, 60 Hz, 151 frames) and its
+    force plates."""
+    import muscleik
+
+    data = Path(muscleik.__file__).resolve().parents[2] / "tests" / "data"
+    walk, grf = data / "gait2392_walk.trc", data / "gait2392_walk_grf.mot"
+    if not walk.is_file():
+        raise FileNotFoundError(f"{walk}: the committed walk is needed (run the bench from a source checkout)")
+    return walk, grf
+
+
+def retarget_walk_fps() -> dict:
+    """Frames/s retargeting a real walk with the muscle criterion (IK tracking; the inverse
+    dynamics and statics pass afterwards is timed separately), min_norm in the same entry."""
+    from muscleik.model import Model
+    from muscleik.retarget.core import Progress, RetargetOptions, retarget
+    import muscleik.retarget.core as core
+
+    model = Model()
+    walk, grf = _walk_clip()
+    out = {}
+    for criterion in ("muscle", "min_norm"):
+        stamps = []
+
+        class Clock(Progress):
+            def __call__(self, k):
+                stamps.append(time.perf_counter())
+
+        saved = core.Progress
+        core.Progress = Clock
+        try:
+            t0 = time.perf_counter()
+            res = retarget(walk, model, RetargetOptions(criterion=criterion, grf=str(grf), plot=False, video=False))
+            wall = time.perf_counter() - t0
+        finally:
+            core.Progress = saved
+        s = res.summary()
+        rate = 1.0 / np.diff(np.asarray(stamps))
+        out[criterion] = {"fps": s["frames_per_s"], "median_fps": float(np.median(rate)), "p1_fps": float(np.percentile(rate, 1)),
+                          "wall_s": wall, "dynamics_s": wall - s["solve_s"], "frames_not_ok": s["frames_not_ok"],
+                          "pelvis_rmse_m": s["pelvis_rmse_m"], "foot_rmse_m": s["foot_rmse_m"]}
+    m, n = out["muscle"], out["min_norm"]
+    return {"median": m["median_fps"], "p99": m["p1_fps"], "n": 151, "unit": "frames/s", "overall_fps": m["fps"],
+            "criterion": "muscle", "min_norm_fps": n["fps"], "min_norm_median_fps": n["median_fps"],
+            "min_norm_ratio": n["fps"] / max(m["fps"], 1e-9), "muscle": m, "min_norm": n, "target_fps": 200.0,
+            "clip": "OpenSim gait2392 example walk (treadmill), 151 frames at 60 Hz, opensim_gait2392 map, --grf"}

@@ -559,9 +559,12 @@ def make_ik(model: Model, criterion: str, q_ref: np.ndarray, dynamic: bool):
 
     if not dynamic:
         return IK(model, IKConfig(criterion=criterion), q0=q_ref)
+    # Loaded heels may lift within a step: in gait the static contact forces the IK computes are
+    # not the ones the motion has (those come from the dynamics afterwards).
+    kw = dict(criterion=criterion, joint_limits=IK_JOINT_LIMITS, contact_complementarity=False)
     if "balance" in getattr(IKConfig, "__dataclass_fields__", {}):
-        return IK(model, IKConfig(criterion=criterion, balance="dynamic"), q0=q_ref)
-    return _dynamic_ik_class()(model, IKConfig(criterion=criterion, joint_limits=IK_JOINT_LIMITS), q0=q_ref)
+        return IK(model, IKConfig(balance="dynamic", **kw), q0=q_ref)
+    return _dynamic_ik_class()(model, IKConfig(**kw), q0=q_ref)
 
 
 def _rebalanced_status(st) -> str:
