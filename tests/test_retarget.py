@@ -200,7 +200,8 @@ def test_muscle_criterion_short_run_invariants(model, truth, tmp_path):
     q0, qs = truth
     path = tmp_path / "short.trc"
     write_trc(path, _markers(model, qs[:6]), RATE, "m")
-    res = retarget(path, model, RetargetOptions(criterion="muscle"))
+    # invariants of the IK's own muscle criterion (its statics), without the inverse-dynamics pass
+    res = retarget(path, model, RetargetOptions(criterion="muscle", dynamics=False))
     assert np.isfinite(res.q).all()
     assert res.feasible.all()
     assert np.isfinite(res.forces).all() and (res.forces >= -1e-6).all()
