@@ -340,6 +340,15 @@ def test_short_squat_cycle_comes_back_to_standing(model):
     assert c["end_heel_height_m"] <= 0.002  # and are back on the floor at the end
     assert c["end_pelvis_error_m"] <= 0.002
     assert c["end_joint_max_diff_rad"] <= np.radians(2.0)
-    # Without the posture term the greedy criterion leaves the heels up (what the term is for).
-    off = ex.run_squat_cycle(1, depth=0.20, step=0.02, config=IKConfig(posture_weight=0.0), model=model)
-    assert off["cycles"][0]["end_heel_height_m"] > 0.01
+
+
+
+def test_heels_down_candidate_is_what_brings_the_heels_down_without_the_posture_term(model):
+    # Without the posture term and without the candidate the greedy criterion leaves the heels
+    # up after the squat; the candidate, kept only where it lowers the static effort, puts them
+    # down (the joints then differ from the start in the freedom the targets leave).
+    kw = dict(depth=0.20, step=0.02, model=model)
+    off = ex.run_squat_cycle(1, config=IKConfig(posture_weight=0.0, heel_down_candidate=False), **kw)["cycles"][0]
+    on = ex.run_squat_cycle(1, config=IKConfig(posture_weight=0.0), **kw)["cycles"][0]
+    assert off["end_heel_height_m"] > 0.01
+    assert on["end_heel_height_m"] <= 0.002 and on["end_pelvis_error_m"] <= 0.002

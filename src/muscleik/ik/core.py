@@ -280,9 +280,9 @@ class IK:
         A solve that stops short of the pelvis target with a heel in the air (the corner a
         greedy step cannot leave: the heel cannot come down without first moving the COM, which
         the pelvis level forbids) tries one "heels down" candidate — the heels brought to the
-        floor as a task above the pelvis, then the goal again — and keeps it only if it ends no
-        farther from the pelvis target and with a lower static effort E = Σ(f/A)² (the muscles
-        decide, on the real contact set of each posture)."""
+        floor as a task above the pelvis, then the goal again with the heels kept down below
+        it — and keeps it only if it ends no farther from the pelvis target and with a lower
+        static effort E = Σ(f/A)² (the muscles decide, on the real contact set of each posture)."""
         goal = self.goal(target)
         conf = self.configuration
         if not goal.is_valid():
@@ -343,7 +343,8 @@ class IK:
         down = HeelsDown(heel)
         n1, t1 = self._iterate(goal, (down,), max_iter, tol,
                                until=lambda st: (st.contact_pos[heel, 2] <= self.config.contact_tol).all())
-        n2, t2 = self._iterate(goal, (), max_iter, tol)
+        # Back to the goal with the heels kept down where the pelvis target allows (below it).
+        n2, t2 = self._iterate(goal, (HeelsDown(heel, level=Level.SEGMENTS),), max_iter, tol)
         res = conf.statics_result()
         better = (pelvis.error(conf.state) <= keep_err + MET_TOL["m"] * 0.1 and res.feasible
                   and (not keep_res.feasible or res.cost < keep_res.cost))
