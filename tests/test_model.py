@@ -366,3 +366,30 @@ def test_squat_loads_command_writes_both_runs_and_the_verdicts(tmp_path, capsys)
     assert paper["com_toward_heels_m"] == pytest.approx(runs["0kg"]["com_ap_m"] - runs["20kg"]["com_ap_m"])
     assert not paper["heels_rise_unloaded"]  # 2 cm of squat: the heels stay down
     assert ("postures" in out["outputs"]) or ("render_error" in out["outputs"])
+
+
+def test_walk_residuals_from_lab_angles_are_explained_by_the_measured_ground_forces(capsys):
+    """The ground forces recorded with the walk are the oracle: with the angles mapped correctly
+    onto the model they balance the motion to a few per cent of body weight (a wrong pelvis tilt
+    sign gives 57 N vertical and 67 N·m pitch RMS, a wrong lumbar sign 52 N·m on the lumbar model)."""
+    import json
+    from pathlib import Path
+
+    from muscleik.cli import main
+
+    data = Path(__file__).parent / "data"
+    res = {}
+    for name in ("myolegs", "myolegs_abdomen"):
+        assert main(["experiment", "walk-residuals", "--model", name, "--ik", str(data / "gait2392_walk_ik.mot"),
+                     "--grf", str(data / "gait2392_walk_grf.mot"), "--json"]) == 0
+        res[name] = json.loads(capsys.readouterr().out)
+    weight = 75.0 * 9.81
+    for name, r in res.items():
+        assert r["residual_force_rms_n"]["vertical"] < 0.04 * weight, name
+        assert r["residual_force_rms_n"]["forward"] < 0.04 * weight, name
+        assert r["residual_moment_rms_nm"]["lateral"] < 0.05 * weight * 0.9, name  # pitch
+    assert res["myolegs_abdomen"]["lumbar_from_file"] == ["lumbar_extension"]
+    # The walk was recorded in the sagittal plane: the two models differ only in the trunk.
+    assert res["myolegs"]["residual_force_rms_n"]["lateral"] == pytest.approx(
+        res["myolegs_abdomen"]["residual_force_rms_n"]["lateral"], rel=1e-3)
+    assert main(["experiment", "walk-residuals", "--model", "myolegs"]) == 2

@@ -10,11 +10,15 @@ from muscleik.strict_json import dumps
 
 def register(sub) -> None:
     p = sub.add_parser("experiment", help="the paper's Section 5 experiments (squat, loaded squat, pelvis forward)")
-    p.add_argument("name", choices=("squat", "pelvis-forward", "squat-matrix", "squat-loads", "squat-cycle"),
+    p.add_argument("name", choices=("squat", "pelvis-forward", "squat-matrix", "squat-loads", "squat-cycle",
+                                           "walk-residuals"),
                    help="squat-loads: the squat at 0 and 40 kg (--load SEGMENT=KG sets the load) side by side, "
                         "and whether the paper's two results hold; squat-cycle: down the depth and back up "
                         "--cycles times, and how the body ends up against its start posture")
     p.add_argument("--cycles", type=int, default=3, help="squat-cycle: how many times down and back up")
+    p.add_argument("--ik", type=Path, default=None, metavar="MOT",
+                   help="walk-residuals: an OpenSim IK result (.mot); the pelvis residual of that walk on --model")
+    p.add_argument("--grf", type=Path, default=None, metavar="MOT", help="walk-residuals: its external-loads file (.mot)")
     p.add_argument("--load", default=None, metavar="SEGMENT=KG", help="added mass, e.g. chest=40")
     p.add_argument("--depth", type=float, default=None, help="pelvis travel, m (default 0.28 squat, 0.10 forward)")
     p.add_argument("--step", type=float, default=0.01, help="pelvis travel per frame, m")
@@ -54,6 +58,8 @@ def cmd_experiment(args) -> int:
         return _matrix(args)
     if args.name == "squat-loads":
         return _loads(args)
+    if args.name == "walk-residuals":
+        return _walk(args)
     if args.name == "squat-cycle":
         return _cycle(args)
     try:
@@ -202,4 +208,31 @@ def _loads(args) -> int:
                   f"down and moves the COM {100 * p['com_toward_heels_m']:.1f} cm toward the heels: "
                   f"{'yes' if p['load_keeps_heels_down'] else 'no'}")
     print(f"  outputs: {', '.join(out['outputs'].values())}")
+    return 0
+
+
+def _walk(args) -> int:
+    from muscleik.dynamics import DynamicsError
+    from muscleik.model import ModelError
+    from muscleik.retarget.readers import MocapError
+    from muscleik.walk_residuals import walk_residuals
+
+    if args.ik is None or args.grf is None:
+        print("error: walk-residuals needs --ik IK.mot and --grf GRF.mot (an OpenSim IK result and its "
+              "external-loads file)", file=sys.stderr)
+        return 2
+    try:
+        out = walk_residuals(args.model, args.ik, args.grf)
+    except (ModelError, MocapError, DynamicsError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(dumps(out))
+        return 0
+    f, mo = out["residual_force_rms_n"], out["residual_moment_rms_nm"]
+    print(f"{out['model']}: {out['frames']} frames at {out['rate_hz']:.0f} Hz, subject {out['subject_mass_kg']:.1f} kg")
+    print(f"  pelvis residual force RMS forward / lateral / vertical: {f['forward']:.1f} / {f['lateral']:.1f} / "
+          f"{f['vertical']:.1f} N")
+    print(f"  pelvis residual moment RMS about forward / lateral / vertical: {mo['forward']:.1f} / {mo['lateral']:.1f} / "
+          f"{mo['vertical']:.1f} N·m")
     return 0
