@@ -211,3 +211,32 @@ def test_video_of_a_short_clip(model, tmp_path):
 
     im = Image.open(path)
     assert im.n_frames == 4 and im.size == (160, 120)
+
+
+# ------------------------------------------------------------------ a real run end to end
+@pytest.fixture(scope="module")
+def run(model):
+    opts = RetargetOptions(criterion="min_norm", grf=str(RUN_GRF), reference=str(DATA / "hamner_run_ik_excerpt.mot"))
+    return retarget(RUN, model, opts)
+
+
+def test_real_run_is_tracked_through_its_flights(run):
+    s = run.summary()
+    assert s["pelvis_rmse_m"] <= 0.02 and s["foot_rmse_m"] <= 0.02 and s["frames_not_ok"] == 0
+    assert s["stance_source"] == "grf" and s["flight_frames"] >= 20
+    assert 2.5 < s["treadmill_speed_m_s"] < 4.0  # Hamner's treadmill run
+    d, p = run.dynamics, run.prepared
+    fl = p.flight
+    # in flight nothing touches the ground and the statics still balances the motion (no balance
+    # failure): the ground force is zero there, the root residual only what the motion leaves
+    assert np.all(d.contact_force[fl] == 0.0)
+    assert d.feasible[fl].mean() > 0.9
+    assert np.median(np.linalg.norm(d.residual_force[fl], axis=1)) < 0.5 * s["body_weight_n"]
+    # in stance the ground carries more than body weight on average (running's impact peaks)
+    assert np.mean(d.contact_force[~fl][:, :, 2].sum(axis=1)) > s["body_weight_n"]
+
+
+def test_real_run_joint_angles_against_opensim(run):
+    s = run.summary()
+    assert s["hip_flexion_rmse_deg"] < 5.0 and s["knee_rmse_deg"] < 5.0 and s["ankle_rmse_deg"] < 6.5
+    assert abs(s["knee_offset_deg"]) < 5.0

@@ -25,11 +25,14 @@ pelvis:
   origin: [R.ASIS, L.ASIS, V.Sacral]
   primary: [y, [L.ASIS], [R.ASIS]]
   secondary: [x, [R.ASIS, L.ASIS], [V.Sacral]]
-feet:              # the heel bone's frame: heel to midfoot (the toe tip is on the toes, which bend)
-  r: {origin: [R.Heel], primary: [x, [R.Midfoot.Sup, R.Midfoot.Lat], [R.Heel]], secondary: [z, world],
-      heel: R.Heel, toe: R.Toe.Tip}
-  l: {origin: [L.Heel], primary: [x, [L.Midfoot.Sup, L.Midfoot.Lat], [L.Heel]], secondary: [z, world],
-      heel: L.Heel, toe: L.Toe.Tip}
+# the heel bone's frame: heel to midfoot (the toe tip is on the toes, which bend), rolled as the
+# medial-lateral midfoot pair says (a foot kept level would ask the subtalar joint for more than
+# its ±20° when a runner's shank leans)
+feet:
+  r: {origin: [R.Heel], primary: [x, [R.Midfoot.Sup, R.Midfoot.Lat], [R.Heel]],
+      secondary: [y, [R.Midfoot.Sup], [R.Midfoot.Lat]], heel: R.Heel, toe: R.Toe.Tip}
+  l: {origin: [L.Heel], primary: [x, [L.Midfoot.Sup, L.Midfoot.Lat], [L.Heel]],
+      secondary: [y, [L.Midfoot.Lat], [L.Midfoot.Sup]], heel: L.Heel, toe: L.Toe.Tip}
 segments:          # pairs on one rigid segment
   - [R.ASIS, L.ASIS]
   - [R.ASIS, V.Sacral]
