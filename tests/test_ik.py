@@ -352,3 +352,12 @@ def test_heels_down_candidate_is_what_brings_the_heels_down_without_the_posture_
     on = ex.run_squat_cycle(1, config=IKConfig(posture_weight=0.0), **kw)["cycles"][0]
     assert off["end_heel_height_m"] > 0.01
     assert on["end_heel_height_m"] <= 0.002 and on["end_pelvis_error_m"] <= 0.002
+
+
+@pytest.mark.parametrize("criterion", ["min_norm", "weighted"])
+def test_baseline_criteria_report_the_statics_of_their_postures(model, criterion):
+    ik = IK(model, IKConfig(criterion=criterion))
+    r = ik.solve(ik.pelvis0 + np.array([0.0, 0.0, -0.02]))
+    assert r.statics.feasible  # the standing-like posture can be held: the statics must say so
+    ref = ik.statics.solve(model.evaluate(r.q), r.statics.contact_mask, warm=False)
+    assert r.statics.cost == pytest.approx(ref.cost, rel=1e-6)

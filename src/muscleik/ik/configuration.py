@@ -35,8 +35,9 @@ class Configuration:
         return self._q
 
     def update(self, q: np.ndarray, state: State | None = None) -> None:
-        """Move to posture `q`. `state`, when given, must be `model.evaluate(q, bodies)` with force
-        bounds (e.g. from the step's own check); otherwise it is evaluated when first asked for."""
+        """Move to posture `q`. `state`, when given, must be `model.evaluate(q, bodies)` (e.g. from
+        the step's own check; without force bounds it is evaluated again with them when the
+        statics is asked for); otherwise it is evaluated when first asked for."""
         q = np.array(q, dtype=float)
         if q.shape != (self.model.nq_root + self.model.n - self.model.n_root,) or not np.isfinite(q).all():
             raise ValueError(f"posture must be a finite vector of {self.model.nq_root + self.model.n - self.model.n_root} "
@@ -78,6 +79,8 @@ class Configuration:
     def statics_result(self) -> StaticsResult:
         """The static optimisation at this posture (with `statics_options`)."""
         if self._statics is None:
+            if not np.isfinite(self.state.f_max).all():  # a state evaluated without force bounds
+                self._state = self.model.evaluate(self._q, bodies=self.bodies)
             self._statics = self.statics.solve(self.state, self.contact_mask, **self.statics_options)
         return self._statics
 
