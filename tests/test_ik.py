@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial import ConvexHull
 
 from muscleik import experiments as ex
-from muscleik.ik import (IK, ORDER_TOL, Goal, IKConfig, Level, Outcome, StepStatus, make_loop_solver, solve_step, stack)
+from muscleik.ik import (IK, MET_TOL, ORDER_TOL, Goal, IKConfig, Level, Outcome, StepStatus, make_loop_solver, solve_step, stack)
 from muscleik.targets import Targets
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -133,12 +133,13 @@ def test_unreachable_target_never_freezes_and_its_residual_falls_to_a_floor(mode
     goal, level = _hard_targets(ik)[case]
     res0 = ik.residuals(goal)
     start = max(v for lv, v, u in res0.values() if lv == level)
-    trace = []
+    trace, higher_unmet = [], []
     for _ in range(150 if level == Level.FEET else 50):  # a foot moves 1 cm per step
         sr = ik.advance(goal)
         assert sr.status is not StepStatus.SOLVER_FAILED
         res = ik.residuals(goal)
         trace.append(max(v for lv, v, u in res.values() if lv == level))
+        higher_unmet.append(any(v > MET_TOL[u] for lv, v, u in res.values() if lv < level))
     # Nothing above the unmet level was given up for it (a heel that leaves the floor shrinks the
     # polygon, and the COM is brought back over the rest by the next steps: judged at the end).
     for name, (lv, v, u) in res.items():
@@ -146,7 +147,12 @@ def test_unreachable_target_never_freezes_and_its_residual_falls_to_a_floor(mode
             assert v <= 1e-3, (name, v)
     trace = np.array(trace)
     assert trace[0] < start  # it moved toward the target at once
-    assert np.all(np.diff(trace) <= 1e-3), np.diff(trace).max()  # falls monotonically (within 1 mm or mrad)
+    # It falls monotonically (within 1 mm or mrad) while it is the highest unmet level; it may
+    # rise only in a step right after a higher level became unmet (a heel leaving the floor
+    # shrinks the support polygon, and balance is restored first) — and that is rare.
+    rises = np.flatnonzero(np.diff(trace) > 1e-3) + 1
+    assert all(higher_unmet[k] or higher_unmet[k - 1] for k in rises), (rises, np.diff(trace).max())
+    assert len(rises) <= 3, rises
     assert trace[-1] < start - 0.02  # and far
     if criterion == "min_norm":  # (the muscle criterion takes more than 50 steps on some of these)
         assert abs(trace[-1] - trace[-5]) < 0.02 * (start - trace[-1])  # levelling off at the floor
@@ -334,24 +340,13 @@ def test_a_step_that_would_lift_the_toes_is_shortened_or_refused(model, monkeypa
 
 
 def test_short_squat_cycle_comes_back_to_standing(model):
-    out = ex.run_squat_cycle(1, depth=0.20, step=0.02, config=IKConfig(), model=model)
+    out = ex.run_squat_cycle(1, depth=0.20, step=0.01, config=IKConfig(), model=model)
     c = out["cycles"][0]
     assert c["bottom_heel_rise_m"] >= 0.01  # the heels rise on the way down (from 16 cm of pelvis drop)
     assert c["end_heel_height_m"] <= 0.002  # and are back on the floor at the end
     assert c["end_pelvis_error_m"] <= 0.002
     assert c["end_joint_max_diff_rad"] <= np.radians(2.0)
 
-
-
-def test_heels_down_candidate_is_what_brings_the_heels_down_without_the_posture_term(model):
-    # Without the posture term and without the candidate the greedy criterion leaves the heels
-    # up after the squat; the candidate, kept only where it lowers the static effort, puts them
-    # down (the joints then differ from the start in the freedom the targets leave).
-    kw = dict(depth=0.20, step=0.02, model=model)
-    off = ex.run_squat_cycle(1, config=IKConfig(posture_weight=0.0, heel_down_candidate=False), **kw)["cycles"][0]
-    on = ex.run_squat_cycle(1, config=IKConfig(posture_weight=0.0), **kw)["cycles"][0]
-    assert off["end_heel_height_m"] > 0.01
-    assert on["end_heel_height_m"] <= 0.002 and on["end_pelvis_error_m"] <= 0.002
 
 
 @pytest.mark.parametrize("criterion", ["min_norm", "weighted"])

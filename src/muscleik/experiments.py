@@ -392,24 +392,28 @@ def run_squat_cycle(cycles: int = 3, *, depth: float = 0.28, step: float = 0.01,
         model = Model(model, joint_limits=config.joint_limits)
     ik = IK(model, config)
     p0 = ik.pelvis0.copy()
-    q_start = ik.q.copy()
     n = int(round(depth / step))
     heels = [i for i, c in enumerate(model.contacts) if c.kind == "heel"]
     path = list(range(1, n + 1)) + list(range(n - 1, -1, -1))
     out = []
     t0 = time.perf_counter()
-    steps = []
+    steps = list(ik.solve(p0).step_ms)  # frame 0 of the squat experiment: the start target
+    q_start = ik.q.copy()
     for c in range(cycles):
         bottom = None
         for j, k in enumerate(path):
             r = ik.solve(p0 + np.array([0.0, 0.0, -k * step]))
             steps += r.step_ms
             if k == n:
-                bottom = float(r.state.contact_pos[heels, 2].max())
+                bottom = r
             if progress:
                 progress(c * len(path) + j, cycles * len(path))
         st = r.state
-        out.append({"bottom_heel_rise_m": bottom,
+        zb = bottom.state.contact_pos[:, 2]
+        out.append({"bottom_heel_rise_m": float(zb[heels].max()),
+                    "bottom_heel_rise_per_side_m": {SIDE_NAMES[s]: float(zb[[i for i in heels if model.contacts[i].side == s]].max())
+                                                    for s in SIDES},
+                    "bottom_pelvis_error_m": bottom.pelvis_error,
                     "end_heel_height_m": float(st.contact_pos[heels, 2].max()),
                     "end_pelvis_error_m": float(np.linalg.norm(st.body_pos["pelvis"] - p0)),
                     "end_joint_max_diff_rad": float(np.abs(model.difference(r.q, q_start)[model.n_root:]).max()),

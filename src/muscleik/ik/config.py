@@ -18,12 +18,15 @@ class Level(IntEnum):
     HARD      joint limits, trust region, floor: always feasible (Δθ = 0 meets them), so the
               step can always be taken.
     FEET      the stance feet (toes segments) keep their pose or move to their targets.
-    CONTACT   contact complementarity: a loaded heel does not leave the floor within a step.
-              Below the feet: it is a condition on the step, and the toes' first-order drift
-              must stay correctable even when it needs a heel to move a fraction of a millimetre.
     BALANCE   COM ground projection inside the support polygon (static balance only).
     FORCES    muscle capacity f ≤ f_max and ground pushing only (β ≥ 0), linearised.
     PELVIS    the pelvis position and orientation targets.
+    CONTACT   contact complementarity: a loaded heel does not leave the floor within a step.
+              Below the pelvis: where the pelvis cannot follow its target otherwise (the ankle
+              at its limit) a heel may lift while still loaded; above the criterion, so that
+              the criterion alone never lifts a loaded heel (the first-frame jump of a squat
+              without complementarity). Above the pelvis it let one heel stay down at its
+              ankle limit and stall a squat 9 cm short.
     SEGMENTS  soft segment targets (e.g. markers of a retargeted clip).
     PASSIVE   the passive-force floor f ≥ f_min, linearised.
     Below all levels, in whatever freedom is left: the criterion (Σ(Δf)², eq. 20) and the
@@ -32,10 +35,10 @@ class Level(IntEnum):
 
     HARD = 0
     FEET = 1
-    CONTACT = 2
-    BALANCE = 3
-    FORCES = 4
-    PELVIS = 5
+    BALANCE = 2
+    FORCES = 3
+    PELVIS = 4
+    CONTACT = 5
     SEGMENTS = 6
     PASSIVE = 7
 
@@ -83,7 +86,7 @@ class IKConfig:
     root_residual_weight: tuple[float, float] = (10.0, 10.0)  # N, N·m: residual scale in "dynamic" balance
     posture_weight: float = 0.3  # relative to the criterion's mean curvature (unit), per rad²
     effort_weight: float = 0.0  # relative: step along −∇E/E (the envelope-theorem effort gradient)
-    heel_down_candidate: bool = True  # `IK.solve` stuck with a heel up tries the heels down, kept if E is lower
+    heel_down_candidate: bool = False  # `IK.solve` stuck with a heel up tries the heels down, kept if E is lower
 
     def __post_init__(self):
         checks = {"criterion": CRITERIA, "ground": ("contact", "prescribed"), "weight": ("newton", "normalised"),

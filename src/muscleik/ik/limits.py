@@ -160,12 +160,10 @@ class SupportPolygon:
         hi = -off - nrm @ st.com[:2] - ctx.config.polygon_margin
         G = [nrm @ st.J_com[:2]]
         # The polygon is that of the contacts at the start of the step: a heel that leaves the
-        # floor in the step shrinks it. So the heels in contact may leave only where the COM
-        # is already over the other contacts (within the margin); otherwise they stay down.
-        heel = mask & self.heels
-        if heel.any() and _depth_inside(st, mask & ~heel) < ctx.config.polygon_margin:
-            G.append(st.J_contact[heel, 2, :])
-            hi = np.concatenate([hi, np.full(int(heel.sum()), FLOOR_SLACK)])
+        # floor in the step shrinks it, and the next steps bring the COM over the rest (this
+        # level has priority over the pelvis). Forbidding the heel to leave until the COM is over
+        # the other contacts was tried: in the squat the pelvis target then pins the COM behind
+        # the toes, one heel stays down at its ankle limit and the squat stalls.
         return Rows(self.level, self.name, np.vstack(G), np.full(len(hi), -np.inf), hi, "m")
 
     def residual_at(self, conf: Configuration) -> float:
