@@ -39,6 +39,7 @@ class _HeelWatch:
         self.solver = solver
         self.joint_names = solver.joint_names
         self.heel = []  # (t, left m, right m)
+        self.postures = []  # (pelvis height m, independent coordinates) of every IK posture
         self._heel_idx = {s: [i for i, c in enumerate(solver.model.contacts) if c.side == s and c.kind == "heel"]
                           for s in ("l", "r")}
         self._t0 = time.monotonic()
@@ -46,6 +47,8 @@ class _HeelWatch:
     def _note(self):
         # The IK has just evaluated its new posture (its step check); no second evaluation here.
         z = self.solver.ik.current_state().contact_pos[:, 2]
+        q = self.solver.ik.q
+        self.postures.append((float(q[2]), q.copy()))
         self.heel.append((time.monotonic() - self._t0, float(z[self._heel_idx["l"]].max()),
                           float(z[self._heel_idx["r"]].max())))
 
@@ -108,6 +111,22 @@ def _plots(record: Path, heel: list, out: Path) -> Path:
     return path
 
 
+def _posture_strip(watch: _HeelWatch, out: Path) -> str:
+    """Start, deepest and end IK postures side by side (offscreen); the file, or why none."""
+    from muscleik.view import render_strip
+
+    if not watch.postures:
+        return "no IK posture recorded"
+    heights = [h for h, _ in watch.postures]
+    deepest = int(np.argmin(heights))
+    picks = [(0, "start"), (deepest, "deepest"), (len(heights) - 1, "end")]
+    path = out / "demo_postures.png"
+    h0 = heights[0]
+    why = render_strip(watch.solver.model, [watch.postures[k][1] for k, _ in picks],
+                       [f"{name}: pelvis {100 * (heights[k] - h0):+.1f} cm" for k, name in picks], path)
+    return why or str(path)
+
+
 def cmd_demo(args) -> int:
     from muscleik.commands.rig import _summary_table, make_solver, open_bus
     from muscleik.inputs import open_input
@@ -149,6 +168,7 @@ def cmd_demo(args) -> int:
     stats["criterion"] = args.criterion
     stats["model"] = solver.solver.model.source
     stats["plots"] = str(_plots(record, heel, args.out))
+    stats["posture_strip"] = _posture_strip(solver, args.out)
     (args.out / "demo_summary.json").write_text(dumps(stats))
     if args.json:
         print(dumps(stats))
@@ -158,4 +178,5 @@ def cmd_demo(args) -> int:
         print(f"heel rise (IK)        left {1000 * hr['left']:.1f} mm, right {1000 * hr['right']:.1f} mm (max over the run)")
         print(f"heel height at end    {1000 * stats['heel_height_end_m']:.1f} mm (the higher heel, IK posture)")
         print(f"plots                 {stats['plots']}")
+        print(f"posture strip         {stats['posture_strip']}")
     return 3 if stats["faults"] or not stats["torque_off_at_exit"] else 0

@@ -141,7 +141,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         with open_bus_and_twin(rig, args.sim, args.sim_fault) as (bus, twin):
             if twin is not None:
                 options.on_origin = twin.set_origin  # injected faults' at= on the loop's clock
-            stats = ControlLoop(rig, bus, solver, source, options).run()
+            view = None
+            if args.view:
+                from muscleik.view import open_view
+
+                view = open_view(rig, solver)
+                if view is not None:
+                    options.on_tick = view.update
+            try:
+                stats = ControlLoop(rig, bus, solver, source, options).run()
+            finally:
+                if view is not None:
+                    view.close()
     except ValueError as e:  # bad fault spec, unknown model, ...
         source.close()
         print(f"error: {e}", file=sys.stderr)
@@ -267,6 +278,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--allow-torque-on", action="store_true", help="take over a rig whose torque is already on")
     p.add_argument("--hold-after", type=float, default=0.1, help="stale input: hold after this many s")
     p.add_argument("--park-after", type=float, default=1.0, help="stale input: ramp to parking after this many s")
+    p.add_argument("--view", action="store_true",
+                   help="operator window: IK posture, the rig's measured posture, pelvis target, support polygon "
+                        "(needs a display; without one the run says so and carries on)")
     p.add_argument("--json", action="store_true", help="print the statistics as JSON")
     p.set_defaults(func=cmd_run)
 

@@ -1,0 +1,169 @@
+"""The operator view and the posture strip: offscreen rendering (MUJOCO_GL=egl), the window
+without a display, and the window itself on a virtual X server (skipped where Xvfb is missing)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from muscleik.model import Model
+from muscleik.rig import load_rig
+
+
+def _muscle_red(img: np.ndarray) -> int:
+    """Pixels of the model's red muscles (MyoLeg draws its tendons red)."""
+    r, g, b = (img[..., k].astype(int) for k in range(3))
+    return int(np.sum((r > 170) & (g < 120) & (b < 120) & (r - g > 80)))
+
+
+def _muscle_rows(img: np.ndarray) -> np.ndarray:
+    r, g, b = (img[..., k].astype(int) for k in range(3))
+    return np.any((r > 170) & (g < 120) & (b < 120) & (r - g > 80), axis=1)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return Model()
+
+
+def test_posture_strip_renders_the_model_offscreen(model, tmp_path):
+    from matplotlib.image import imread
+
+    from muscleik.view import render_strip
+
+    stand = model.standing_posture()
+    squat = model.squat_posture(0.1)
+    path = tmp_path / "strip.png"
+    why = render_strip(model, [stand, squat, stand], ["start", "deepest", "end"], path)
+    if why and "OpenGL" in why:
+        pytest.skip(why)
+    assert why is None and path.exists()
+    img = (imread(path)[..., :3] * 255).astype(np.uint8)
+    # the centre of each panel (the background's posters at its sides are red too)
+    thirds = [t[:, int(0.3 * t.shape[1]): int(0.7 * t.shape[1])] for t in np.array_split(img, 3, axis=1)]
+    assert all(_muscle_red(t) > 500 for t in thirds)  # the model is drawn in each panel
+    # start and end are the same posture; in the squat the thighs (top of the red) are lower
+    tops = [int(np.argmax(_muscle_rows(t))) for t in thirds]
+    assert abs(tops[0] - tops[2]) <= 2 and tops[1] > tops[0] + 10, tops
+
+
+def test_view_without_a_display_says_so_and_returns_none(monkeypatch, capsys, model):
+    from muscleik.view import open_view
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+
+    class Solver:
+        pass
+
+    Solver.model = model
+    assert open_view(load_rig("dynamixel_leg", calibration=False), Solver()) is None
+    assert "no display" in capsys.readouterr().err
+
+
+def test_run_view_without_a_display_carries_on(monkeypatch, capsys):
+    import muscleik.commands.rig as cmd
+    from muscleik.cli import main
+    from muscleik.soak.rigs import StandInSolver
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.setattr(cmd, "make_solver", lambda criterion, rate, model=None: StandInSolver(
+        load_rig("dynamixel_leg", calibration=False).human_joints))
+    rc = main(["run", "dynamixel_leg", "--sim", "--input", "trajectory:sway", "--duration", "0.5", "--view", "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0 and json.loads(cap.out)["ticks"] > 10
+    assert "running without the operator window" in cap.err
+
+
+WINDOW = textwrap.dedent("""
+    import json, os, sys, time
+    import numpy as np
+    from PIL import ImageGrab
+    from muscleik.model import Model
+    from muscleik.rig import load_rig
+    from muscleik.targets import Targets
+    from muscleik.view import open_view
+
+    class Solver:
+        model = Model()
+
+    rig = load_rig("dynamixel_leg", calibration=False)
+    view = open_view(rig, Solver())
+    if view is None:
+        print(json.dumps({"opened": False})); sys.exit(0)
+    measured = np.full(len(rig.joints), 0.3)  # the rig's posture: every joint bent 0.3 rad
+    t_end = time.monotonic() + 60
+    red = green = 0
+    while time.monotonic() < t_end:  # a software-rendered window takes a few seconds to load
+        view.update(None, measured, Targets(pelvis_offset=np.array([0.0, 0.0, -0.1])))
+        time.sleep(0.1)
+        if view.frames < 40:
+            continue
+        img = np.asarray(ImageGrab.grab(xdisplay=os.environ["DISPLAY"]))[..., :3]
+        r, g, b = (img[..., k].astype(int) for k in range(3))
+        red = int(np.sum((r > 170) & (g < 120) & (b < 120) & (r - g > 80)))
+        green = int(np.sum((g > 180) & (r < 100) & (b < 120)))
+        if red > 1000 and green > 200:
+            break
+    print(json.dumps({"opened": True, "frames": view.frames, "muscle_red": red, "rig_green": green}), flush=True)
+    view.close()
+""")
+
+
+@pytest.mark.skipif(shutil.which("Xvfb") is None, reason="needs a virtual X server (Debian package xvfb)")
+def test_window_on_a_virtual_x_server_draws_the_model_and_the_rig(tmp_path):
+    display = f":{90 + os.getpid() % 100}"
+    xvfb = subprocess.Popen(["Xvfb", display, "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        sock = f"/tmp/.X11-unix/X{display[1:]}"
+        t_end = time.monotonic() + 20
+        while not os.path.exists(sock) and time.monotonic() < t_end and xvfb.poll() is None:
+            time.sleep(0.1)
+        if not os.path.exists(sock):
+            pytest.skip(f"Xvfb did not start on {display}")
+        # the window uses GLFW: no EGL choice inherited from this process (mujoco sets PyOpenGL's too)
+        env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+        env["DISPLAY"] = display
+        script = tmp_path / "window.py"
+        script.write_text(WINDOW)
+        proc = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        out = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert out["opened"], proc.stderr[-2000:]
+        assert out["frames"] >= 40
+        assert out["muscle_red"] > 1000, out  # the model is drawn
+        assert out["rig_green"] > 200, out  # and the rig's measured posture over it
+    finally:
+        xvfb.terminate()
+        xvfb.wait(10)
+
+
+def test_demo_posture_strip_picks_start_deepest_end(model, tmp_path):
+    from matplotlib.image import imread
+
+    from muscleik.commands.demo import _posture_strip
+
+    stand, squat = model.standing_posture(), model.squat_posture(0.12)
+    mid = model.squat_posture(0.05)
+
+    class Watch:  # what the demo's wrapper of the IK records: (pelvis height, posture) per step
+        solver = type("S", (), {"model": model})()
+        postures = [(float(q[2]), q) for q in (stand, mid, squat, mid, stand)]
+
+    out = _posture_strip(Watch(), tmp_path)
+    if "OpenGL" in out:
+        pytest.skip(out)
+    assert out == str(tmp_path / "demo_postures.png")
+    img = (imread(out)[..., :3] * 255).astype(np.uint8)
+    thirds = [t[:, int(0.3 * t.shape[1]): int(0.7 * t.shape[1])] for t in np.array_split(img, 3, axis=1)]
+    tops = [int(np.argmax(_muscle_rows(t))) for t in thirds]
+    assert abs(tops[0] - tops[2]) <= 2 and tops[1] > tops[0] + 10, tops  # the deepest one in the middle
