@@ -50,6 +50,7 @@ def run_campaign(*, fuzz: int = 0, safety: int = 0, faults_minutes: float = 0.0,
         out["udp"] = {**{k: getattr(udp, k) for k in ("datagrams", "crashes", "estops_sent", "estops_honoured",
                                                       "unchecked_targets")},
                       "runs": udp.runs, "bad_messages": udp.bad_messages, "torque_unconfirmed": udp.torque_unconfirmed,
+                      "bus_faults": udp.bus_faults,
                       "examples": udp.examples,
                       "seconds": round(time.monotonic() - t, 1)}
     if safety:
