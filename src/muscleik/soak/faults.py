@@ -139,15 +139,21 @@ def one_fault_run(rig, kind: str, actuator_id: int, at: float, tmp: Path) -> dic
     source = ScriptedInput(kind if kind in ("e-stop", "stale-input") else None, at)
     rec = tmp / "run.csv"
     timer = None
+    clock = {}  # the loop's origin, and when the signal really went out (a timer thread may be late)
+
+    def send_sigterm() -> None:
+        clock["sent"] = time.monotonic()
+        os.kill(os.getpid(), signal.SIGTERM)
     with start_twin(driver, specs, faults) as twin:
         bus = create_bus(driver, specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
 
         def on_origin(t: float) -> None:
             nonlocal timer
+            clock["origin"] = t
             twin.set_origin(t)
             source.set_origin(t)
             if kind == "SIGTERM":
-                timer = threading.Timer(max(0.0, t + at - time.monotonic()), os.kill, (os.getpid(), signal.SIGTERM))
+                timer = threading.Timer(max(0.0, t + at - time.monotonic()), send_sigterm)
                 timer.start()
 
         duration = at + (1.5 if kind == "stale-input" else 1.0)
@@ -158,6 +164,8 @@ def one_fault_run(rig, kind: str, actuator_id: int, at: float, tmp: Path) -> dic
             timer.cancel()
             timer.join()
         torque = _twin_torque(driver, twin, rig.ids)
+    if "sent" in clock:
+        at = clock["sent"] - clock["origin"]
     _, rows = _rows(rec)
     t = np.array([float(r[0]) for r in rows])
     modes = [r[1] for r in rows]
