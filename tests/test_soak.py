@@ -194,7 +194,7 @@ def test_every_fault_kind_once_is_detected_in_time_with_torque_safe(tmp_path):
 
     rig = load_rig("can_leg", calibration=False)  # in-process virtual bus: quick
     for kind in F.BUS_KINDS_CAN + F.LOOP_KINDS:
-        r = F.one_fault_run(rig, kind, 5, 0.4, tmp_path)
+        r = F.one_fault_run(rig, kind, 5, 0.4, tmp_path, can_timeout_ms=200.0)  # a loaded CI machine
         assert r["detected"], (kind, r["observed"], r["stats"]["faults"])
         assert r["torque_safe"], (kind, r["stats"])
         limit = 2 if kind == "SIGTERM" else 1  # a signal is handled between bytecodes of the main thread

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from muscleik.sim.dynamixel import SIM_TIMEOUT_MS
 from muscleik.soak.rigs import StandInSolver, resources
 from muscleik.targets import Targets
 
@@ -121,8 +122,9 @@ def _settled(before: dict[str, int]) -> dict[str, int]:
         time.sleep(0.05)
 
 
-def one_fault_run(rig, kind: str, actuator_id: int, at: float, tmp: Path) -> dict:
-    """One loop run with one fault; returns what happened (see `soak_faults`)."""
+def one_fault_run(rig, kind: str, actuator_id: int, at: float, tmp: Path, can_timeout_ms: float = 50.0) -> dict:
+    """One loop run with one fault; returns what happened (see `soak_faults`). `can_timeout_ms`:
+    the simulated CAN bus's reply timeout (a `delay` fault is 2.4 times the reply timeout)."""
     from muscleik.drivers import create_bus
     from muscleik.loop import ControlLoop, LoopOptions
     from muscleik.sim import FaultSpec, start_twin
@@ -133,8 +135,8 @@ def one_fault_run(rig, kind: str, actuator_id: int, at: float, tmp: Path) -> dic
     if kind in BUS_KINDS_DXL + BUS_KINDS_CAN:
         params = {}
         if kind == "delay":
-            # beyond each twin's reply timeout: 100 ms (Dynamixel), 50 ms (CAN)
-            params = {"ms": "250" if driver == "dynamixel" else "120"}
+            # beyond each twin's reply timeout: 100 ms (Dynamixel), can_timeout_ms (CAN)
+            params = {"ms": str(2.5 * (SIM_TIMEOUT_MS if driver == "dynamixel" else can_timeout_ms))}
         faults = [FaultSpec(kind, actuator_id, at, params)]
     source = ScriptedInput(kind if kind in ("e-stop", "stale-input") else None, at)
     rec = tmp / "run.csv"
@@ -144,7 +146,8 @@ def one_fault_run(rig, kind: str, actuator_id: int, at: float, tmp: Path) -> dic
     def send_sigterm() -> None:
         clock["sent"] = time.monotonic()
         os.kill(os.getpid(), signal.SIGTERM)
-    with start_twin(driver, specs, faults) as twin:
+    extra = {} if driver == "dynamixel" else {"reply_timeout_ms": can_timeout_ms}
+    with start_twin(driver, specs, faults, **extra) as twin:
         bus = create_bus(driver, specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
 
         def on_origin(t: float) -> None:
