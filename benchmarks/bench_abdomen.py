@@ -20,7 +20,12 @@ def ik_step_abdomen_ms() -> dict:
     from muscleik.ik import IK, IKConfig
     from muscleik.model import Model
 
-    iks = {name: IK(Model(name), IKConfig(criterion="muscle")) for name in ("myolegs", "myolegs_abdomen")}
+    # Each model with its default geometry (what a user gets), and MyoLeg with the exact paths too:
+    # the abdomen model's fit may be refused (then it runs on MuJoCo's exact paths), and the ratio
+    # at equal geometry separates the cost of the three lumbar coordinates from that of the paths.
+    models = {"myolegs": Model("myolegs"), "myolegs_abdomen": Model("myolegs_abdomen"),
+              "myolegs_exact": Model("myolegs", geometry="exact")}
+    iks = {name: IK(m, IKConfig(criterion="muscle")) for name, m in models.items()}
     times: dict[str, list] = {name: [] for name in iks}
     for k in range(N_STEPS):
         # A slow squat down and up: ≈ 1 mm of pelvis travel per step.
@@ -28,9 +33,12 @@ def ik_step_abdomen_ms() -> dict:
         for name, ik in iks.items():
             target = ik.pelvis0 + np.array([0.0, 0.0, -depth])
             t0 = time.perf_counter()
-            q, _, _ = ik.step(target)
+            ik.advance(target)  # one step, taken, as the loop does (as ik_step_ms times it)
             times[name].append((time.perf_counter() - t0) * 1e3)
-            ik.q = q
     base = float(np.median(times["myolegs"]))
-    return summarise(times["myolegs_abdomen"], ratio_to_myolegs=float(np.median(times["myolegs_abdomen"]) / base),
-                     myolegs_median=base)
+    exact = float(np.median(times["myolegs_exact"]))
+    abd = float(np.median(times["myolegs_abdomen"]))
+    return summarise(times["myolegs_abdomen"], ratio_to_myolegs=abd / base, myolegs_median=base,
+                     geometry={n: m.geometry for n, m in models.items()},
+                     ratio_to_myolegs_same_geometry=abd / exact if models["myolegs_abdomen"].geometry == "exact"
+                     else abd / base, myolegs_exact_median=exact)
