@@ -64,16 +64,16 @@ def _synthetic_treadmill(belt: float, rate=100.0, cycle=1.0, duty=0.6, seconds=4
 def test_treadmill_stance_with_a_known_belt_speed():
     belt = 1.3
     feet, heights, truth = _synthetic_treadmill(belt)
-    est = kinematic_stance(feet, heights, 100.0, contact_height=0.03, contact_speed=0.35)
+    est = kinematic_stance(feet, heights, 100.0, contact_height=0.03, contact_speed=0.7)
     assert est.source == "kinematic-treadmill"
     assert est.belt_velocity[0] == pytest.approx(-belt, abs=0.02) and abs(est.belt_velocity[1]) < 1e-9
-    given = kinematic_stance(feet, heights, 100.0, contact_height=0.03, contact_speed=0.35, treadmill_speed=belt)
+    given = kinematic_stance(feet, heights, 100.0, contact_height=0.03, contact_speed=0.7, treadmill_speed=belt)
     for st in (est, given):
         for s in ("r", "l"):
             assert np.mean(st.contact[s] == truth[s]) > 0.97
             assert st.contact[s].mean() == pytest.approx(0.6, abs=0.03)
     # judged against the lab floor instead of the belt, the stance foot "moves": stance is lost
-    overground = kinematic_stance(feet, heights, 100.0, contact_height=0.03, contact_speed=0.35, treadmill_speed=0.0)
+    overground = kinematic_stance(feet, heights, 100.0, contact_height=0.03, contact_speed=0.7, treadmill_speed=0.0)
     assert overground.source == "kinematic" and overground.contact["r"].mean() < 0.1
 
 
@@ -82,7 +82,7 @@ def test_overground_feet_give_no_belt():
     # the same gait seen overground: add the body's progression, stance feet stand still
     t = np.arange(len(heights["r"])) / 100.0
     over = {s: f + np.outer(1.3 * t, [1.0, 0.0, 0.0]) for s, f in feet.items()}
-    st = kinematic_stance(over, heights, 100.0, contact_height=0.03, contact_speed=0.35)
+    st = kinematic_stance(over, heights, 100.0, contact_height=0.03, contact_speed=0.7)
     assert st.source == "kinematic" and not np.any(st.belt_velocity)
     assert np.mean(st.contact["l"] == truth["l"]) > 0.97
 

@@ -46,7 +46,7 @@ class RetargetOptions:
     fit: bool = True
     soft: bool = True
     contact_height: float = 0.03
-    contact_speed: float = 0.35
+    contact_speed: float = 0.7  # m/s relative to the ground (belt): 0.35 lost a runner's stance (9 % vs 37 %)
     max_iter_first: int = 200
     plot: bool = True
     model: str | None = None  # built-in model name or XML path (None: the default); see `retarget`
