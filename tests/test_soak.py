@@ -206,13 +206,15 @@ def test_cli_soak_small_version_of_each_campaign(capsys):
 
     rc = main(["soak", "--fuzz", "300", "--safety", "200", "--faults", "0.05", "--kill", "1", "--stress", "2", "--json"])
     out = json.loads(capsys.readouterr().out)
-    assert set(out["fuzz"]) >= {"packets", "crashes", "hangs", "bad_crc_replies", "bad_packet_state_changes"}
-    assert set(out["udp"]) >= {"datagrams", "crashes", "estops_sent", "estops_honoured", "unchecked_targets"}
-    assert set(out["safety"]) >= {"cases", "out_of_limits", "over_rate", "nan_commands"}
-    assert set(out["faults"]) >= {"runs", "leaks", "by_kind"} and out["faults"]["runs"] >= 1
+    # exactly the keys the campaign's figures are published under
+    assert set(out) == {"fuzz", "udp", "safety", "faults", "kill", "stress", "details", "seconds"}
+    assert set(out["fuzz"]) == {"packets", "crashes", "hangs", "bad_crc_replies", "bad_packet_state_changes"}
+    assert set(out["udp"]) == {"datagrams", "crashes", "estops_sent", "estops_honoured", "unchecked_targets"}
+    assert set(out["safety"]) == {"cases", "out_of_limits", "over_rate", "nan_commands"}
+    assert set(out["faults"]) == {"runs", "leaks", "by_kind"} and out["faults"]["runs"] >= 1
     for fig in out["faults"]["by_kind"].values():
-        assert set(fig) >= {"injected", "detected", "max_delay_ticks", "torque_safe"}
-    assert set(out["kill"]) >= {"runs", "readable", "max_rows_lost"} and out["kill"]["readable"] == 1
+        assert set(fig) == {"injected", "detected", "max_delay_ticks", "torque_safe"}
+    assert set(out["kill"]) == {"runs", "readable", "max_rows_lost"} and out["kill"]["readable"] == 1
     assert out["stress"]["unchecked_commands"] == 0
     assert "seconds" in out
     assert out["fuzz"]["crashes"] == out["fuzz"]["hangs"] == 0

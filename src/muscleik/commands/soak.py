@@ -50,7 +50,7 @@ def cmd_soak(args) -> int:
         print(dumps(result))
     else:
         for part, v in result.items():
-            if isinstance(v, dict):
+            if isinstance(v, dict) and part != "details":
                 print(f"{part}: " + ", ".join(f"{k} {x}" for k, x in v.items()
                                               if not isinstance(x, (dict, list))))
         print(f"seconds: {result['seconds']}")

@@ -16,8 +16,9 @@ from typing import Callable
 
 def run_campaign(*, fuzz: int = 0, safety: int = 0, faults_minutes: float = 0.0, kill: int = 0,
                  stress_s: float = 0.0, seed: int = 0, progress: Callable[[str], None] | None = None) -> dict:
-    """Run the parts asked for; returns {"fuzz", "udp", "safety", "faults", "kill", "stress",
-    "seconds"} with the keys present for the parts that ran."""
+    """Run the parts asked for; returns {"fuzz", "udp", "safety", "faults", "kill", "seconds"}
+    with exactly the keys of `docs/reliability.md` for the parts that ran, plus "stress" and
+    "details" (per-part breakdowns, examples of any failure, timings)."""
     say = progress or (lambda _m: None)
     # every part's code is loaded now, so that a long campaign runs one version of it throughout
     from muscleik.soak import faults, fuzz as _fuzz, safety as _safety, udp as _udp  # noqa: F401
@@ -26,6 +27,7 @@ def run_campaign(*, fuzz: int = 0, safety: int = 0, faults_minutes: float = 0.0,
     from muscleik.drivers import can_mit as _can_mit, dynamixel as _dxl  # noqa: F401
     t0 = time.monotonic()
     out: dict = {}
+    details: dict = {}
     if fuzz:
         from muscleik.soak import fuzz as fz
         from muscleik.soak.udp import soak_udp
@@ -40,47 +42,49 @@ def run_campaign(*, fuzz: int = 0, safety: int = 0, faults_minutes: float = 0.0,
             "hangs": emu.hangs + drv.hangs,
             "bad_crc_replies": emu.bad_crc_replies,
             "bad_packet_state_changes": emu.bad_packet_state_changes + can.bad_frame_state_changes,
-            "emulator": asdict(emu),
-            "driver": asdict(drv),
-            "can": asdict(can),
-            "seconds": round(time.monotonic() - t, 1),
         }
+        details["fuzz"] = {"emulator": asdict(emu), "driver": asdict(drv), "can": asdict(can),
+                           "seconds": round(time.monotonic() - t, 1)}
         t = time.monotonic()
         udp = soak_udp(fuzz, seed, progress=lambda k: say(f"udp {k}/{fuzz}"))
-        out["udp"] = {**{k: getattr(udp, k) for k in ("datagrams", "crashes", "estops_sent", "estops_honoured",
-                                                      "unchecked_targets")},
-                      "runs": udp.runs, "bad_messages": udp.bad_messages, "torque_unconfirmed": udp.torque_unconfirmed,
-                      "bus_faults": udp.bus_faults,
-                      "examples": udp.examples,
-                      "seconds": round(time.monotonic() - t, 1)}
+        out["udp"] = {k: getattr(udp, k) for k in ("datagrams", "crashes", "estops_sent", "estops_honoured",
+                                                    "unchecked_targets")}
+        details["udp"] = {"runs": udp.runs, "bad_messages": udp.bad_messages,
+                          "torque_unconfirmed": udp.torque_unconfirmed, "bus_faults": udp.bus_faults,
+                          "examples": udp.examples, "seconds": round(time.monotonic() - t, 1)}
     if safety:
         from muscleik.soak.safety import soak_safety
 
         t = time.monotonic()
         s = soak_safety(safety, seed, progress=lambda k: say(f"safety {k}/{safety}"))
         out["safety"] = {"cases": s.cases, "out_of_limits": s.out_of_limits, "over_rate": s.over_rate,
-                         "nan_commands": s.nan_commands, "ticks": s.ticks, "estops_ignored": s.estops_ignored,
-                         "crashes": s.crashes, "examples": s.examples, "seconds": round(time.monotonic() - t, 1)}
+                         "nan_commands": s.nan_commands}
+        details["safety"] = {"ticks": s.ticks, "estops_ignored": s.estops_ignored, "crashes": s.crashes,
+                             "examples": s.examples, "seconds": round(time.monotonic() - t, 1)}
     if faults_minutes:
         from muscleik.soak.faults import soak_faults
 
         t = time.monotonic()
         f = soak_faults(faults_minutes, seed, progress=lambda k: say(f"faults run {k}"))
+        keys = ("injected", "detected", "max_delay_ticks", "torque_safe")
         out["faults"] = {"runs": f.runs, "leaks": f.leaks,
-                         "by_kind": {k: asdict(v) for k, v in sorted(f.by_kind.items())},
-                         "examples": f.examples, "leak_examples": f.leak_examples,
-                         "seconds": round(time.monotonic() - t, 1)}
+                         "by_kind": {k: {x: getattr(v, x) for x in keys} for k, v in sorted(f.by_kind.items())}}
+        details["faults"] = {"observed": {k: v.observed for k, v in sorted(f.by_kind.items())},
+                             "examples": f.examples, "leak_examples": f.leak_examples,
+                             "seconds": round(time.monotonic() - t, 1)}
     if kill:
         from muscleik.soak.faults import soak_kill
 
         t = time.monotonic()
         k = soak_kill(kill, seed, progress=lambda i: say(f"kill run {i}/{kill}"))
-        out["kill"] = {**asdict(k), "seconds": round(time.monotonic() - t, 1)}
+        out["kill"] = {"runs": k.runs, "readable": k.readable, "max_rows_lost": k.max_rows_lost}
+        details["kill"] = {"flush_every": k.flush_every, "examples": k.examples, "seconds": round(time.monotonic() - t, 1)}
     if stress_s:
         from muscleik.soak.faults import soak_stress
 
         say("stress")
         out["stress"] = asdict(soak_stress(stress_s))
+    out["details"] = details
     out["seconds"] = round(time.monotonic() - t0, 1)
     return out
 
@@ -111,8 +115,9 @@ def problems(result: dict) -> list[str]:
         k = result["kill"]
         if k["readable"] != k["runs"]:
             bad.append(f"kill: {k['readable']} of {k['runs']} recordings readable")
-        if k["max_rows_lost"] > k["flush_every"]:
-            bad.append(f"kill: {k['max_rows_lost']} rows lost (flush_every {k['flush_every']})")
+        flush_every = result.get("details", {}).get("kill", {}).get("flush_every", 1)
+        if k["max_rows_lost"] > flush_every:
+            bad.append(f"kill: {k['max_rows_lost']} rows lost (flush_every {flush_every})")
     if "stress" in result:
         s = result["stress"]
         if s["unchecked_commands"] or not s["watchdog_ok"] or s["faults"]:
