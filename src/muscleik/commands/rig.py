@@ -127,7 +127,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"error: muscleik run: {e}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        source = open_input(args.input, **({"speed": args.speed} if args.speed is not None else {}))
+        opts = {"speed": args.speed} if args.speed is not None else {}
+        if args.input.startswith("mocap:") and getattr(solver, "model", None) is not None:
+            opts["model"] = solver.model  # the clip is fitted to the model the IK drives
+        source = open_input(args.input, **opts)
     except (ValueError, ConfigError, RuntimeError, OSError) as e:
         print(f"error: --input {args.input}: {e}", file=sys.stderr)
         return EXIT_USAGE
