@@ -240,3 +240,26 @@ def test_real_run_joint_angles_against_opensim(run):
     s = run.summary()
     assert s["hip_flexion_rmse_deg"] < 5.0 and s["knee_rmse_deg"] < 5.0 and s["ankle_rmse_deg"] < 6.5
     assert abs(s["knee_offset_deg"]) < 5.0
+
+
+def test_muscle_criterion_gets_the_demand_of_the_motion(model):
+    """With the muscle criterion the IK's statics is given each frame's M q̈ + c (from a
+    minimum-norm pass): the IK's own statics then carries the residuals of a dynamic frame."""
+    from muscleik import dynamics as dyn
+    from muscleik.retarget.core import _goal_takes_demand, make_ik, track_goals
+
+    assert _goal_takes_demand()
+    p = _prepare(model, WALK, grf=str(WALK_GRF))
+    goals = p.goals(True)[:20]
+    q_ref = model.standing_posture()
+    opts = RetargetOptions(criterion="muscle")
+    first = track_goals(model, make_ik(model, "min_norm", q_ref, True), q_ref, goals, opts)
+    _, D = dyn.demand(model, np.array([s.q for s in first]), p.clip.rate)
+    from dataclasses import replace
+
+    states = track_goals(model, make_ik(model, "muscle", q_ref, True), q_ref,
+                         [replace(g, demand=D[k]) for k, g in enumerate(goals)], opts)
+    assert all(s.pelvis_error < 1e-3 and s.toe_drift < 1e-3 for s in states)
+    given = [s.statics for s in states if s.statics is not None and s.statics.demand is not None]
+    assert len(given) >= 15
+    np.testing.assert_allclose(given[-1].demand, D[len(states) - 1])

@@ -15,7 +15,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mujoco
@@ -480,26 +480,19 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
     q_ref = model.standing_posture()
     prep = prepare(clip, mapping, model, q_ref, opts)
     goals = prep.goals(opts.soft)
-    ik = make_ik(model, opts.criterion, q_ref, dynamic=True)  # a clip is timed input
     bar = Progress(len(goals), clip.name, progress)
     t0 = time.perf_counter()
-    for g in approach_goals(model, q_ref, goals[0]):  # from the reference posture to frame 0
-        ik.solve(g, max_iter=APPROACH_ITER)
-    ik.solve(goals[0], max_iter=opts.max_iter_first)
-    states = []
-    for k, g in enumerate(goals):
-        if k:
-            for h in between_goals(goals[k - 1], g):
-                ik.solve(h, max_iter=BETWEEN_ITER)
-        st = ik.solve(g)
-        if st.pelvis_error > RECOVER_M or st.toe_drift > RECOVER_M:
-            # lost (a target out of reach): approach the goal again from where the IK is
-            n = int(min(APPROACH_STEPS, math.ceil(max(st.pelvis_error, st.toe_drift) / BETWEEN_MOVE_M)))
-            for h in approach_goals(model, ik.q, g, n):
-                ik.solve(h, max_iter=BETWEEN_ITER)
-            st = ik.solve(g)
-        states.append(st)
-        bar(k)
+    demand_pass = opts.dynamics and opts.criterion == "muscle" and _goal_takes_demand() and len(goals) >= 3
+    if demand_pass:
+        # The muscle criterion's statics needs each frame's demand M q̈ + c, which needs the
+        # motion: a minimum-norm pass gives it (the targets fix the posture up to the toes).
+        from muscleik import dynamics as dyn
+
+        first = track_goals(model, make_ik(model, "min_norm", q_ref, dynamic=True), q_ref, goals, opts)
+        _, D = dyn.demand(model, np.array([st.q for st in first]), clip.rate, opts.cutoff_hz)
+        goals = [replace(g, demand=D[k]) for k, g in enumerate(goals)]
+    ik = make_ik(model, opts.criterion, q_ref, dynamic=True)  # a clip is timed input
+    states = track_goals(model, ik, q_ref, goals, opts, bar)
     solve_s = time.perf_counter() - t0
 
     T = len(states)
@@ -539,6 +532,36 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
 
 
 # =========================================================================== IK driving
+def _goal_takes_demand() -> bool:
+    from muscleik.ik import Goal
+
+    return "demand" in getattr(Goal, "__dataclass_fields__", {})
+
+
+def track_goals(model: Model, ik, q_ref: np.ndarray, goals: list, opts: RetargetOptions, bar=None) -> list:
+    """Follow `goals` with `ik`: approach the first from the reference posture, intermediate
+    goals where targets jump, a lost frame approached again from where the IK is."""
+    for g in approach_goals(model, q_ref, goals[0]):  # from the reference posture to frame 0
+        ik.solve(g, max_iter=APPROACH_ITER)
+    ik.solve(goals[0], max_iter=opts.max_iter_first)
+    states = []
+    for k, g in enumerate(goals):
+        if k:
+            for h in between_goals(goals[k - 1], g):
+                ik.solve(h, max_iter=BETWEEN_ITER)
+        st = ik.solve(g)
+        if st.pelvis_error > RECOVER_M or st.toe_drift > RECOVER_M:
+            # lost (a target out of reach): approach the goal again from where the IK is
+            n = int(min(APPROACH_STEPS, math.ceil(max(st.pelvis_error, st.toe_drift) / BETWEEN_MOVE_M)))
+            for h in approach_goals(model, ik.q, g, n):
+                ik.solve(h, max_iter=BETWEEN_ITER)
+            st = ik.solve(g)
+        states.append(st)
+        if bar:
+            bar(k)
+    return states
+
+
 APPROACH_STEPS = 40  # goals from the reference posture to the first frame
 APPROACH_ITER = 20
 APPROACH_LIFT_M = 0.05  # feet lifted mid-way so they do not scrape the floor
