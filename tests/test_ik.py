@@ -356,3 +356,16 @@ def test_baseline_criteria_report_the_statics_of_their_postures(model, criterion
     assert r.statics.feasible  # the standing-like posture can be held: the statics must say so
     ref = ik.statics.solve(model.evaluate(r.q), r.statics.contact_mask, warm=False)
     assert r.statics.cost == pytest.approx(ref.cost, rel=1e-6)
+
+
+def test_goal_demand_reaches_the_statics_and_dynamic_balance_uses_root_residuals(model):
+    ik = IK(model, IKConfig(balance="dynamic"))
+    demand = np.zeros(model.n)
+    demand[2] = 200.0  # 200 N more upward demand on the root (an accelerating body)
+    r = ik.solve(Goal(ik.pelvis0 + np.array([0.0, 0.0, -0.01]), demand=demand))
+    assert r.outcome is Outcome.MET and np.isfinite(r.q).all()
+    assert r.statics.feasible and r.statics.demand is not None
+    np.testing.assert_allclose(r.statics.demand, demand)
+    assert r.statics.residual_weight is not None  # the root residuals are on in dynamic balance
+    static = IK(model, IKConfig()).solve(Goal(ik.pelvis0 + np.array([0.0, 0.0, -0.01])))
+    assert static.statics.residual_weight is None and static.statics.demand is None
