@@ -120,6 +120,7 @@ def summary(run: Run) -> dict:
         "experiment": run.name,
         "model": m.source,
         "criterion": cfg.criterion,
+        "geometry": m.geometry,
         "load_kg": run.load_kg,
         "load_segment": run.load_segment if run.load_kg else None,
         "frames": len(run.frames),

@@ -181,7 +181,9 @@ class PathFit:
                     t2[:, :, k] = size_L + size_g + (mi * (n + 1) + cw) * (n + 1) + cv
             blocks.append(dict(D=D, T=T, p=p, K1=1 + D, coords=gc, centre=self.centre[gi, :D], half=half,
                                coef=np.ascontiguousarray(self.coef[gi][:, keep, :T]),
-                               gather=np.ascontiguousarray(gather), gather1=np.ascontiguousarray(gather[:, :, : 1 + D]),
+                               # slot-major (D, g, T, K): the product over slots runs on contiguous arrays
+                               gather=np.ascontiguousarray(gather.transpose(3, 0, 1, 2)),
+                               gather1=np.ascontiguousarray(gather[:, :, : 1 + D].transpose(3, 0, 1, 2)),
                                inv_scale=1.0 / scale, t1=t1, t2=t2,
                                k1=np.arange(1, p, dtype=float), k2=(np.arange(2, p) * np.arange(1, p - 1)).astype(float)))
         object.__setattr__(self, "_blocks", blocks)
@@ -209,7 +211,13 @@ class PathFit:
             else:
                 K = b["K1"]
                 idx, t1, t2, sc = b["gather1"], b["t1"][:, :, :K], b["t2"][:, :, :K], b["inv_scale"][:, :K]
-            terms = tab.ravel()[idx].prod(axis=-1) if D else np.ones(idx.shape[:3])  # (g, T, K)
+            if D:
+                G = tab.ravel()[idx]  # (D, g, T, K)
+                terms = G[0]
+                for k in range(1, D):
+                    terms = terms * G[k]
+            else:
+                terms = np.ones(idx.shape[1:4])  # (g, T, K)
             R = (b["coef"] @ terms) * sc[:, None, :]  # (g, Mg, K)
             out[t1] = R
             out[t2] = R

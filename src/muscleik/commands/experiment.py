@@ -36,6 +36,8 @@ def register(sub) -> None:
                    help="a foot point carrying force cannot leave the floor within one IK step")
     p.add_argument("--model", default=None, metavar="NAME|PATH",
                    help="built-in model (myolegs, myolegs_abdomen: with the lumbar spine) or MuJoCo XML; default myolegs")
+    p.add_argument("--geometry", choices=("auto", "fitted", "exact"), default="auto",
+                   help="muscle paths: fitted polynomials (fast), MuJoCo's exact paths, or auto (fitted when accurate)")
     p.add_argument("--out", type=Path, default=Path("out/experiments"), help="output directory")
     p.add_argument("--no-compare", action="store_true", help="skip the min_norm run beside it")
     p.add_argument("--json", action="store_true", help="print the JSON summary to stdout")
@@ -69,8 +71,13 @@ def cmd_experiment(args) -> int:
                        lower_rows=args.lower_rows, heel_pad=args.heel_pad, heel_spring=args.heel_spring,
                        contact_complementarity=args.complementarity == "on")
         depth = args.depth if args.depth is not None else (0.28 if args.name == "squat" else 0.10)
+        model = args.model
+        if args.geometry != "auto":
+            from muscleik.model import Model
+
+            model = Model(args.model, joint_limits=cfg.joint_limits, geometry=args.geometry)
         kw = dict(depth=depth, step=args.step, load_kg=load.mass if load else 0.0,
-                  load_segment=load.segment if load else "chest", model=args.model)
+                  load_segment=load.segment if load else "chest", model=model)
         runs = {args.criterion: ex.run_experiment(args.name, config=cfg, progress=_progress(args.criterion), **kw)}
         if not args.no_compare and args.criterion != "min_norm":
             base = IKConfig(criterion="min_norm", pelvis=args.pelvis, pelvis_orientation=args.pelvis_orientation,
@@ -83,7 +90,8 @@ def cmd_experiment(args) -> int:
     if "min_norm" in runs and args.criterion != "min_norm":
         out["min_norm"] = ex.summary(runs["min_norm"])
     tag = (f"{args.name}_{args.criterion}" + (f"_{load.segment}{load.mass:g}kg" if load else "")
-           + (f"_{Path(args.model).stem}" if args.model else ""))
+           + (f"_{Path(args.model).stem}" if args.model else "")
+           + (f"_{args.geometry}" if args.geometry != "auto" else ""))
     out_dir = args.out / tag
     out["outputs"] = ex.write_outputs(runs, out_dir)
     (out_dir / "summary.json").write_text(dumps(out))
