@@ -712,6 +712,21 @@ def _control(emu: Emulator, msg: tuple, reply) -> bool:
 
 
 THREAD_SWITCH_INTERVAL = 100e-6  # s: GIL hand-over while a thread-mode twin runs
+_switch_users = [0, 0.005]  # running thread-mode twins, the interval to restore after the last
+
+
+def _short_switch_interval(delta: int) -> None:
+    """The first thread-mode twin shortens the GIL switch interval, the last one restores it."""
+    with _switch_lock:
+        if delta > 0 and _switch_users[0] == 0:
+            _switch_users[1] = sys.getswitchinterval()
+            sys.setswitchinterval(min(_switch_users[1], THREAD_SWITCH_INTERVAL))
+        _switch_users[0] += delta
+        if delta < 0 and _switch_users[0] == 0:
+            sys.setswitchinterval(_switch_users[1])
+
+
+_switch_lock = threading.Lock()
 
 
 class DynamixelTwin:
@@ -775,8 +790,7 @@ class DynamixelTwin:
             # The SDK busy-polls the port holding the GIL between short reads; a thread waiting
             # for the GIL gets it only after the switch interval (5 ms by default), which was
             # the reply tail in thread mode. A short interval while the twin runs.
-            self._switch_interval = sys.getswitchinterval()
-            sys.setswitchinterval(min(self._switch_interval, THREAD_SWITCH_INTERVAL))
+            _short_switch_interval(+1)
             self._thread = threading.Thread(target=self._thread_main, name="dxl-emulator", daemon=True)
             self._thread.start()
         return self
@@ -858,7 +872,7 @@ class DynamixelTwin:
             self._thread.join(5)
             os.close(self._stop_r)
             os.close(self._stop_w)
-            sys.setswitchinterval(self._switch_interval)
+            _short_switch_interval(-1)
         self.port = None
 
     def __enter__(self) -> "DynamixelTwin":
