@@ -369,3 +369,27 @@ def test_goal_demand_reaches_the_statics_and_dynamic_balance_uses_root_residuals
     assert r.statics.residual_weight is not None  # the root residuals are on in dynamic balance
     static = IK(model, IKConfig()).solve(Goal(ik.pelvis0 + np.array([0.0, 0.0, -0.01])))
     assert static.statics.residual_weight is None and static.statics.demand is None
+
+
+def test_heels_down_candidate_is_kept_only_where_it_lowers_the_static_effort(model):
+    # Reach the heels-up corner after a squat (no posture term), then solve the standing target
+    # from there with and without the candidate. (Here the candidate is tried — the solve stops
+    # short with the heels up — and its heels-down posture, which the pelvis then lifts again,
+    # is rejected.)
+    cfg = IKConfig(posture_weight=0.0)
+    ik = IK(model, cfg)
+    p0 = ik.pelvis0.copy()
+    for k in list(range(1, 11)) + list(range(9, 0, -1)):
+        ik.solve(p0 + np.array([0.0, 0.0, -0.02 * k]))
+    corner = ik.q.copy()
+    results = {}
+    for cand in (False, True):
+        other = IK(model, IKConfig(posture_weight=0.0, heel_down_candidate=cand), q0=ik.q0)
+        other.reset(corner)
+        other.toes = ik.toes
+        results[cand] = other.solve(p0)
+    off, on = results[False], results[True]
+    assert on.statics.feasible and off.statics.feasible
+    assert on.statics.cost <= off.statics.cost * (1 + 1e-9)  # never a posture of higher effort
+    assert on.pelvis_error <= off.pelvis_error + 1e-4  # nor farther from the pelvis target
+    assert on.iterations > off.iterations  # the candidate was tried
