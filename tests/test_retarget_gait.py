@@ -263,3 +263,15 @@ def test_muscle_criterion_gets_the_demand_of_the_motion(model):
     given = [s.statics for s in states if s.statics is not None and s.statics.demand is not None]
     assert len(given) >= 15
     np.testing.assert_allclose(given[-1].demand, D[len(states) - 1])
+
+
+def test_pelvis_list_fix_evens_the_knees(walk, model):
+    """The pelvis frame is turned (list) so both legs have the same longest reach: the left and
+    right knee offsets against OpenSim's IK then differ by less than 5° (14° vs 7° without)."""
+    ref = read_storage(WALK_IK)
+    t = walk.prepared.times
+    off = {}
+    for s in ("r", "l"):
+        col = model.nq_root + model.index[f"knee_angle_{s}"] - model.n_root
+        off[s] = float(np.mean(np.degrees(walk.q[:, col]) + np.interp(t, ref.time, ref.column(f"knee_angle_{s}"))))
+    assert abs(off["r"] - off["l"]) < 5.0

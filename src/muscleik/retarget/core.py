@@ -158,8 +158,10 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
     lc, lm = np.array(lc), np.array(lm)
     s = float(lm.sum() / lc.sum()) if opts.fit and lc.size else 1.0
     s_segments = s
+    fix = np.eye(3)  # constant correction of the clip's pelvis frame (see `leg_symmetry`)
     if opts.fit and mapping.legs and good.any():
-        s = leg_scale(model, q_ref, mapping, pts, good)
+        fix = leg_symmetry(model, q_ref, mapping, pts, good, s)
+        s = leg_scale(model, q_ref, mapping, pts, good, fix)
     for (a, b), c, m_ in zip(mapping.segments, lc, lm):
         ratios[f"{a}-{b}"] = float(m_ / (s * c)) if c > 0 else float("inf")
     if s != s_segments:  # the leg scale decides; the segments still catch mislabelled markers
@@ -203,6 +205,8 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
     def transfer(spec, body):
         """Clip frame per frame composed with the model's constant frame->body transform."""
         Oc, Rc = build_frames(spec, P, Rw, up)
+        if spec is mapping.pelvis:
+            Rc = Rc @ fix
         Om_, Rm_ = build_frames(spec, L, {j: np.eye(3) for j in rots}, up)
         t = Rm_.T @ (st.body_pos[body] - Om_)
         U = Rm_.T @ st.body_mat[body]
@@ -236,6 +240,8 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
                 Rc, Rm_ = np.broadcast_to(np.eye(3), (clip.n_frames, 3, 3)), np.eye(3)
             else:
                 _, Rc = build_frames(spec, P, Rw, up)
+                if spec is mapping.pelvis:
+                    Rc = Rc @ fix
                 _, Rm_ = build_frames(spec, L, {j: np.eye(3) for j in rots}, up)
             off = Rm_.T @ (st.body_pos[sp.body] - L[sp.point])
             soft[sp.body] = P[sp.point] + Rc @ off
@@ -250,7 +256,61 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
 LEG_REACH = 0.999
 
 
-def leg_scale(model: Model, q_ref: np.ndarray, mapping: Mapping, pts: dict, good: np.ndarray) -> float:
+def _leg_terms(model, q_ref, mapping, pts, good, fix):
+    """Per side (d, r, straight length): clip leg vector s·d + r (see `leg_scale`)."""
+    up = np.array([0.0, 0.0, 1.0])
+    Op, Rp = build_frames(mapping.pelvis, pts, None, up)
+    Rp = Rp @ fix
+    L0 = model_landmarks(model, q_ref, mapping)
+    Opm, Rpm = build_frames(mapping.pelvis, L0, None, up)
+    straight = model.posture_from_angles({n: 0.0 for n in model.joint_names}, root=q_ref[: model.nq_root])
+    bodies = tuple(f"{b}_{s}" for s in mapping.legs for b in ("femur", "talus"))
+    st = model.evaluate(straight, bodies=bodies)
+    st0 = model.evaluate(q_ref, bodies=bodies)
+    out = {}
+    for side in mapping.legs:
+        Of, Rf = build_frames(mapping.feet[side].frame, pts, None, up)
+        Ofm, Rfm = build_frames(mapping.feet[side].frame, L0, None, up)
+        th = Rpm.T @ (st0.body_pos[f"femur_{side}"] - Opm)  # hip centre in the pelvis frame (m)
+        ta = Rfm.T @ (st0.body_pos[f"talus_{side}"] - Ofm)  # ankle centre in the foot frame (m)
+        out[side] = (Op[good] - Of[good], np.einsum("tij,j->ti", Rp[good], th) - np.einsum("tij,j->ti", Rf[good], ta),
+                     float(np.linalg.norm(st.body_pos[f"femur_{side}"] - st.body_pos[f"talus_{side}"])))
+    return out
+
+
+LIST_FIX_MAX = np.radians(5.0)
+
+
+def leg_symmetry(model: Model, q_ref: np.ndarray, mapping: Mapping, pts: dict, good: np.ndarray,
+                 s: float) -> np.ndarray:
+    """A constant turn of the clip's pelvis frame about its forward axis (pelvis list, within
+    ±5°) that gives both legs the same longest hip-to-ankle length over the clip. The pelvis
+    frame comes from markers on the skin at generic places; a frame listed by a degree lowers
+    one hip centre and that leg, too long for its foot, bends its knee throughout (a constant
+    left–right knee offset). Legs of equal length are the model's assumption anyway."""
+    from scipy.optimize import brentq
+
+    sides = list(mapping.legs)
+    if len(sides) != 2:
+        return np.eye(3)
+
+    def fix(a: float) -> np.ndarray:
+        c, sn = math.cos(a), math.sin(a)
+        return np.array([[1.0, 0.0, 0.0], [0.0, c, -sn], [0.0, sn, c]])
+
+    def asym(a: float) -> float:
+        t = _leg_terms(model, q_ref, mapping, pts, good, fix(a))
+        (d0, r0, l0), (d1, r1, l1) = t[sides[0]], t[sides[1]]
+        return float(np.linalg.norm(s * d0 + r0, axis=1).max() / l0 - np.linalg.norm(s * d1 + r1, axis=1).max() / l1)
+
+    lo, hi = asym(-LIST_FIX_MAX), asym(LIST_FIX_MAX)
+    if lo * hi > 0:
+        return np.eye(3)  # no turn within ±5° evens them: leave the markers' frame
+    return fix(brentq(asym, -LIST_FIX_MAX, LIST_FIX_MAX, xtol=1e-5))
+
+
+def leg_scale(model: Model, q_ref: np.ndarray, mapping: Mapping, pts: dict, good: np.ndarray,
+              fix: np.ndarray = np.eye(3)) -> float:
     """Clip → model scale from leg length: hip centre to ankle centre, its maximum over the clip
     `LEG_REACH` × the model's with the knee straight.
 
@@ -263,22 +323,9 @@ def leg_scale(model: Model, q_ref: np.ndarray, mapping: Mapping, pts: dict, good
     """
     from scipy.optimize import brentq
 
-    up = np.array([0.0, 0.0, 1.0])
-    Op, Rp = build_frames(mapping.pelvis, pts, None, up)
-    L0 = model_landmarks(model, q_ref, mapping)
-    Opm, Rpm = build_frames(mapping.pelvis, L0, None, up)
-    straight = model.posture_from_angles({n: 0.0 for n in model.joint_names}, root=q_ref[: model.nq_root])
-    bodies = tuple(f"{b}_{s}" for s in mapping.legs for b in ("femur", "talus"))
-    st = model.evaluate(straight, bodies=bodies)
-    st0 = model.evaluate(q_ref, bodies=bodies)
-    terms, target = [], 0.0
-    for side in mapping.legs:
-        Of, Rf = build_frames(mapping.feet[side].frame, pts, None, up)
-        Ofm, Rfm = build_frames(mapping.feet[side].frame, L0, None, up)
-        th = Rpm.T @ (st0.body_pos[f"femur_{side}"] - Opm)  # hip centre in the pelvis frame (m)
-        ta = Rfm.T @ (st0.body_pos[f"talus_{side}"] - Ofm)  # ankle centre in the foot frame (m)
-        terms.append((Op[good] - Of[good], np.einsum("tij,j->ti", Rp[good], th) - np.einsum("tij,j->ti", Rf[good], ta)))
-        target += float(np.linalg.norm(st.body_pos[f"femur_{side}"] - st.body_pos[f"talus_{side}"])) / len(mapping.legs)
+    legs = _leg_terms(model, q_ref, mapping, pts, good, fix)
+    terms = [(d, r) for d, r, _ in legs.values()]
+    target = float(np.mean([l for _, _, l in legs.values()]))
 
     def excess(s: float) -> float:
         return max(float(np.linalg.norm(s * d + r, axis=1).max()) for d, r in terms) - LEG_REACH * target
