@@ -70,6 +70,7 @@ def run_campaign(*, fuzz: int = 0, safety: int = 0, faults_minutes: float = 0.0,
         out["faults"] = {"runs": f.runs, "leaks": f.leaks,
                          "by_kind": {k: {x: getattr(v, x) for x in keys} for k, v in sorted(f.by_kind.items())}}
         details["faults"] = {"observed": {k: v.observed for k, v in sorted(f.by_kind.items())},
+                             "disturbed": f.disturbed,
                              "examples": f.examples, "leak_examples": f.leak_examples,
                              "seconds": round(time.monotonic() - t, 1)}
     if kill:
@@ -78,7 +79,8 @@ def run_campaign(*, fuzz: int = 0, safety: int = 0, faults_minutes: float = 0.0,
         t = time.monotonic()
         k = soak_kill(kill, seed, progress=lambda i: say(f"kill run {i}/{kill}"))
         out["kill"] = {"runs": k.runs, "readable": k.readable, "max_rows_lost": k.max_rows_lost}
-        details["kill"] = {"flush_every": k.flush_every, "examples": k.examples, "seconds": round(time.monotonic() - t, 1)}
+        details["kill"] = {"flush_every": k.flush_every, "not_started": k.not_started, "examples": k.examples,
+                           "seconds": round(time.monotonic() - t, 1)}
     if stress_s:
         from muscleik.soak.faults import soak_stress
 

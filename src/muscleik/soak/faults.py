@@ -53,6 +53,7 @@ EXPECTED_ERROR = {  # fault kind -> error kinds that name it correctly
     "unplug": {"no-reply"},
 }
 HOLD_AFTER_S, PARK_AFTER_S = 0.1, 0.5
+CAN_TIMEOUT_MS = 200.0  # the simulated CAN bus's reply timeout in the campaign (a loaded machine)
 GRACE_S = 2.0  # threads and processes of a run get this long to end before a leak is counted
 
 
@@ -98,6 +99,7 @@ class FaultsResult:
     by_kind: dict = field(default_factory=dict)
     examples: list = field(default_factory=list)
     leak_examples: list = field(default_factory=list)
+    disturbed: dict = field(default_factory=dict)  # runs a fault before the injection ended
 
 
 def _rows(path: Path) -> tuple[list[str], list[list[str]]]:
@@ -166,14 +168,26 @@ def one_fault_run(rig, kind: str, actuator_id: int, at: float, tmp: Path, can_ti
         if timer is not None:
             timer.cancel()
             timer.join()
+        # the twin may still be working through the torque-off packets of a starved moment
+        t_end = time.monotonic() + 1.0
         torque = _twin_torque(driver, twin, rig.ids)
+        while any(torque.values()) and time.monotonic() < t_end:
+            time.sleep(0.05)
+            torque = _twin_torque(driver, twin, rig.ids)
     if "sent" in clock:
         at = clock["sent"] - clock["origin"]
     _, rows = _rows(rec)
     t = np.array([float(r[0]) for r in rows])
     modes = [r[1] for r in rows]
     n_before = int(np.sum(t < at))
-    out = {"stats": stats, "detected": False, "delay": None, "torque_safe": False, "observed": None}
+    out = {"stats": stats, "detected": False, "delay": None, "torque_safe": False, "observed": None,
+           "disturbed": False}
+    first = stats["faults"][0] if stats["faults"] else None
+    if first is not None and first["tick"] is not None and first["tick"] < n_before - 1:
+        # a fault before the injection: a simulated actuator starved of CPU missed its timeout.
+        # The loop handled it (checked below) but it says nothing about the injected kind.
+        out["disturbed"] = True
+        out["observed"] = f"{first['kind']} before the injection"
     if kind in EXPECTED_ERROR:
         f = stats["faults"][0] if stats["faults"] else None
         out["observed"] = f["kind"] if f else stats["stop_reason"]
@@ -194,8 +208,11 @@ def one_fault_run(rig, kind: str, actuator_id: int, at: float, tmp: Path, can_ti
             last_fresh = t[n_before - 1]  # the last tick that read the input before it went silent
             n_threshold = int(np.sum(t <= last_fresh + HOLD_AFTER_S))
             out["delay"] = hold[0] - (n_threshold - 1)
-    others_off = all(not v for i, v in torque.items() if i != actuator_id or kind in LOOP_KINDS)
-    named = stats["torque_off_at_exit"] or set(stats["unreachable_at_exit"]) <= {actuator_id}
+    failed = {actuator_id} if kind not in LOOP_KINDS else set()
+    if out["disturbed"] and first["actuator_id"] is not None:
+        failed = {first["actuator_id"]}
+    others_off = all(not v for i, v in torque.items() if i not in failed)
+    named = stats["torque_off_at_exit"] or set(stats["unreachable_at_exit"]) <= failed
     out["torque_safe"] = bool(others_off and named)
     return out
 
@@ -207,6 +224,7 @@ def soak_faults(minutes: float, seed: int = 0, progress=None) -> FaultsResult:
     rng = random.Random(seed)
     rigs = [load_rig("dynamixel_leg", calibration=False), load_rig("can_leg", calibration=False)]
     out = FaultsResult()
+    disturbed = out.disturbed
     t_end = time.monotonic() + 60.0 * minutes
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -220,15 +238,22 @@ def soak_faults(minutes: float, seed: int = 0, progress=None) -> FaultsResult:
             at = round(rng.uniform(0.3, 1.5), 3)
             before = resources()
             try:
-                r = one_fault_run(rig, kind, aid, at, tmp)
+                r = one_fault_run(rig, kind, aid, at, tmp, can_timeout_ms=CAN_TIMEOUT_MS)
             except Exception as e:  # noqa: BLE001 - a run that raises is a finding, not the end
-                r = {"detected": False, "delay": None, "torque_safe": False, "observed": f"{type(e).__name__}: {e}"}
+                r = {"detected": False, "delay": None, "torque_safe": False, "observed": f"{type(e).__name__}: {e}",
+                     "disturbed": False}
             after = _settled(before)
             out.runs += 1
             if any(after[x] > before[x] for x in before):
                 out.leaks += 1
                 if len(out.leak_examples) < 5:
                     out.leak_examples.append(f"{rig.bus.driver} {kind}: {before} -> {after}")
+            if r["disturbed"]:
+                disturbed["runs"] = disturbed.get("runs", 0) + 1
+                disturbed["torque_safe"] = disturbed.get("torque_safe", 0) + int(r["torque_safe"])
+                if progress:
+                    progress(out.runs)
+                continue
             key = kind
             fig = out.by_kind.setdefault(key, KindFigures())
             fig.injected += 1
@@ -280,6 +305,7 @@ class KillResult:
     readable: int = 0
     max_rows_lost: int = 0
     flush_every: int = 1
+    not_started: int = 0
     examples: list = field(default_factory=list)
 
 
@@ -295,9 +321,18 @@ def soak_kill(n: int, seed: int = 0, flush_every: int = 5, progress=None) -> Kil
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
             with open(counter, "r+b") as f:
                 m = mmap.mmap(f.fileno(), 8)
-                t_end = time.monotonic() + 60
+                t_end = time.monotonic() + 180
                 while struct.unpack("<q", m[:8])[0] < 20 and proc.poll() is None and time.monotonic() < t_end:
                     time.sleep(0.02)
+                if struct.unpack("<q", m[:8])[0] < 20:  # never got to record: not a recording lost
+                    proc.kill()
+                    proc.wait(30)
+                    out.not_started += 1
+                    err = proc.stderr.read().decode(errors="replace")[-300:] if proc.stderr else ""
+                    if len(out.examples) < 5:
+                        out.examples.append(f"run {k}: the child did not start recording: {err}")
+                    m.close()
+                    continue
                 time.sleep(rng.uniform(0.0, 1.5))
                 proc.send_signal(signal.SIGKILL)
                 proc.wait(30)
