@@ -24,6 +24,8 @@ BENCHMARKS: dict[str, str] = {
     "retarget_fps": "muscleik.benchmarks.bench_retarget:retarget_fps",
     "retarget_walk_fps": "muscleik.benchmarks.bench_retarget:retarget_walk_fps",
     "ik_step_abdomen_ms": "muscleik.benchmarks.bench_abdomen:ik_step_abdomen_ms",
+    "dxl_ping_process_ms": "muscleik.benchmarks.bench_dynamixel:dxl_ping_process_ms",
+    "dxl_ping_thread_ms": "muscleik.benchmarks.bench_dynamixel:dxl_ping_thread_ms",
     "path_fit_length_rms_mm": "muscleik.benchmarks.bench_core:path_fit_length_rms_mm",
     "path_fit_moment_arm_rms_mm": "muscleik.benchmarks.bench_core:path_fit_moment_arm_rms_mm",
 }

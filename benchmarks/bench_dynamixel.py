@@ -48,3 +48,60 @@ def dxl_cycle_thread_ms() -> dict:
 def dxl_cycle_process_ms() -> dict:
     """Sync write + sync read of 12 servos, emulator in its own process (ms)."""
     return _cycle_ms("process")
+
+
+PINGS = 2000
+BLOCK = 100  # pings per block; tuned and untuned blocks alternate so both see the same load
+
+
+def _ping_pair(mode: str, pings: int = PINGS) -> dict:
+    """SDK ping round trips (return delay 0) to two emulators open side by side — one with the
+    latency measures on (`tuned`, see DynamixelTwin), one without — in alternating blocks, and
+    the first ping after each one's start."""
+    import dynamixel_sdk as sdk
+
+    from muscleik.sim.dynamixel import DynamixelTwin
+
+    servos = {i: "XM430-W350" for i in range(1, N_SERVOS + 1)}
+    out = {}
+    with DynamixelTwin(servos, mode=mode, tuned=True) as a, DynamixelTwin(servos, mode=mode, tuned=False) as b:
+        ph = sdk.PacketHandler(2.0)
+        ports, first, times, failed = {}, {}, {"tuned": [], "untuned": []}, {"tuned": 0, "untuned": 0}
+        for name, twin in (("tuned", a), ("untuned", b)):
+            port = sdk.PortHandler(twin.port)
+            port.openPort()
+            port.setBaudRate(twin.baud)
+            t0 = time.perf_counter()
+            ph.ping(port, 1)
+            first[name] = (time.perf_counter() - t0) * 1e3
+            for i in range(1, N_SERVOS + 1):
+                ph.write1ByteTxRx(port, i, 9, 0)  # return delay time 0, as the driver configures
+            ports[name] = port
+        for k in range(2 * pings // BLOCK):
+            name = ("tuned", "untuned")[k % 2]
+            for j in range(BLOCK):
+                t0 = time.perf_counter()
+                _, res, _ = ph.ping(ports[name], 1 + j % N_SERVOS)
+                times[name].append((time.perf_counter() - t0) * 1e3)
+                failed[name] += res != sdk.COMM_SUCCESS
+        scheduling = a.scheduling
+        for port in ports.values():
+            port.closePort()
+    for name in ("tuned", "untuned"):
+        t = np.array(times[name])
+        out[name] = {"median": float(np.median(t)), "p99": float(np.percentile(t, 99)), "n": int(t.size),
+                     "max": float(t.max()), "over_2ms_fraction": float(np.mean(t > 2.0)),
+                     "failed": int(failed[name]), "first_ping_ms": first[name]}
+    res = dict(out["tuned"], mode=mode, emulator_scheduling=scheduling, untuned=out["untuned"])
+    res["p99_ratio_to_untuned"] = out["tuned"]["p99"] / out["untuned"]["p99"]
+    return res
+
+
+def dxl_ping_process_ms() -> dict:
+    """SDK ping round trip, emulator in its own process (ms); the untuned emulator beside it."""
+    return _ping_pair("process")
+
+
+def dxl_ping_thread_ms() -> dict:
+    """SDK ping round trip, emulator in a thread of this process (ms); the untuned emulator beside it."""
+    return _ping_pair("thread")

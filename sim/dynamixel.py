@@ -640,12 +640,14 @@ def _child_main(fd: int) -> None:
     """Entry point of the emulator process: settings arrive on the control connection `fd`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     conn = Connection(fd)
-    servos, model, faults, positions = conn.recv()
+    servos, model, faults, positions, tuned = conn.recv()
     emu = Emulator(servos, model=model, faults=faults, positions=positions)
     master, slave, path = _open_pty()
-    emu.scheduling = _raise_priority()
-    _warm_up(emu)
-    _quiet_gc()
+    emu.scheduling = "default"
+    if tuned:
+        emu.scheduling = _raise_priority()
+        _warm_up(emu)
+        _quiet_gc()
     conn.send(path)
 
     def on_control(fd: int) -> bool:
@@ -738,11 +740,15 @@ class DynamixelTwin:
     """
 
     def __init__(self, servos: Mapping[int, str], *, model: str = "XM430-W350", faults: Sequence[FaultSpec] = (),
-                 baud: int = 4_000_000, mode: str = "process", positions: Mapping[int, float] | None = None):
+                 baud: int = 4_000_000, mode: str = "process", positions: Mapping[int, float] | None = None,
+                 tuned: bool = True):
         if mode not in ("process", "thread"):
             raise ValueError(f"mode must be 'process' or 'thread', got {mode!r}")
         self.mode = mode
         self.baud = baud
+        # `tuned=False`: none of the latency measures (priority, warm-up, GC, GIL interval); the
+        # benchmarks' same-run baseline.
+        self._tuned = tuned
         self._servos = dict(servos)
         self._model = model
         self._faults = list(faults)
@@ -778,7 +784,7 @@ class DynamixelTwin:
                                           pass_fds=(child_sock.fileno(),), stdin=subprocess.DEVNULL)
             child_sock.close()
             self._conn = Connection(parent_sock.detach())
-            self._conn.send((self._servos, self._model, self._faults, self._positions))
+            self._conn.send((self._servos, self._model, self._faults, self._positions, self._tuned))
             if not self._conn.poll(30):
                 self._proc.kill()
                 raise RuntimeError("Dynamixel emulator process did not start")
@@ -790,14 +796,15 @@ class DynamixelTwin:
             # The SDK busy-polls the port holding the GIL between short reads; a thread waiting
             # for the GIL gets it only after the switch interval (5 ms by default), which was
             # the reply tail in thread mode. A short interval while the twin runs.
-            _short_switch_interval(+1)
+            if self._tuned:
+                _short_switch_interval(+1)
             self._thread = threading.Thread(target=self._thread_main, name="dxl-emulator", daemon=True)
             self._thread.start()
         return self
 
     def _thread_main(self) -> None:
         # Linux schedules threads one by one: this raises the emulator thread only.
-        self.emulator.scheduling = _raise_priority()
+        self.emulator.scheduling = _raise_priority() if self._tuned else "default"
         try:
             _serve(self.emulator, self._master, [self._stop_r], lambda fd: False)
         finally:
@@ -872,7 +879,8 @@ class DynamixelTwin:
             self._thread.join(5)
             os.close(self._stop_r)
             os.close(self._stop_w)
-            _short_switch_interval(-1)
+            if self._tuned:
+                _short_switch_interval(-1)
         self.port = None
 
     def __enter__(self) -> "DynamixelTwin":
