@@ -620,48 +620,16 @@ RECOVER_M = 0.02  # a frame left this far off its targets is approached again fr
 
 
 def make_ik(model: Model, criterion: str, q_ref: np.ndarray, dynamic: bool):
-    """The IK for a clip. `dynamic`: timed input, balance by the dynamics, not by the COM over the
-    support polygon (single support and flight have no static balance). Uses the IK's own
-    `balance="dynamic"` where it has one; otherwise an IK without the support-polygon rows whose
-    balance-only statuses ("COM ... outside the support polygon") are replaced by the tracking
-    verdict."""
+    """The IK for a clip. `dynamic`: timed input, balance by the dynamics (`balance="dynamic"`),
+    not by the COM over the support polygon (single support and flight have no static balance)."""
     from muscleik.ik import IK, IKConfig
 
     if not dynamic:
         return IK(model, IKConfig(criterion=criterion), q0=q_ref)
     # Loaded heels may lift within a step: in gait the static contact forces the IK computes are
     # not the ones the motion has (those come from the dynamics afterwards).
-    kw = dict(criterion=criterion, joint_limits=IK_JOINT_LIMITS, contact_complementarity=False)
-    if "balance" in getattr(IKConfig, "__dataclass_fields__", {}):
-        return IK(model, IKConfig(balance="dynamic", **kw), q0=q_ref)
-    return _dynamic_ik_class()(model, IKConfig(**kw), q0=q_ref)
-
-
-def _rebalanced_status(st) -> str:
-    if not st.status.startswith("COM ") or "outside the support polygon" not in st.status:
-        return st.status
-    if st.pelvis_error > 1e-3:
-        return f"pelvis task not met ({st.pelvis_error * 1000:.1f} mm short)"
-    if st.toe_drift > 1e-3:
-        return f"toes off target ({st.toe_drift * 1000:.1f} mm)"
-    return "ok"
-
-
-def _dynamic_ik_class():
-    from muscleik.ik import IK, SupportPolygon
-
-    class DynamicBalanceIK(IK):
-        """IK without the support-polygon rows (see `make_ik`)."""
-
-        def constraints(self):
-            return [c for c in super().constraints() if not isinstance(c, SupportPolygon)]
-
-        def solve(self, target, max_iter: int = 40, tol: float = 2e-4):
-            st = super().solve(target, max_iter=max_iter, tol=tol)
-            st.status = _rebalanced_status(st)
-            return st
-
-    return DynamicBalanceIK
+    return IK(model, IKConfig(criterion=criterion, joint_limits=IK_JOINT_LIMITS, contact_complementarity=False,
+                              balance="dynamic"), q0=q_ref)
 
 
 def _lerp_pose(p0, R0, p1, R1, u: float):
