@@ -185,7 +185,9 @@ class PathFit:
                                gather=np.ascontiguousarray(gather.transpose(3, 0, 1, 2)),
                                gather1=np.ascontiguousarray(gather[:, :, : 1 + D].transpose(3, 0, 1, 2)),
                                inv_scale=1.0 / scale, t1=t1, t2=t2,
-                               k1=np.arange(1, p, dtype=float), k2=(np.arange(2, p) * np.arange(1, p - 1)).astype(float)))
+                               inv_scale_1=np.ascontiguousarray(1.0 / scale[:, : 1 + D]),
+                               t1_1=np.ascontiguousarray(t1[:, :, : 1 + D]),
+                               powers=np.arange(p), k1=np.arange(1, p, dtype=float), k2=(np.arange(2, p) * np.arange(1, p - 1)).astype(float)))
         object.__setattr__(self, "_blocks", blocks)
         object.__setattr__(self, "_sizes", (size_L, size_g, (m + 1) * (n + 1) * (n + 1)))
 
@@ -200,17 +202,16 @@ class PathFit:
             D, p = b["D"], b["p"]
             x = (th[b["coords"]] - b["centre"]) / b["half"]  # (g, D)
             tab = np.zeros(x.shape + (p, 3))
-            P = x[:, :, None] ** np.arange(p)
+            P = x[:, :, None] ** b["powers"]
             tab[:, :, :, 0] = P
             if p > 1:
                 tab[:, :, 1:, 1] = b["k1"] * P[:, :, :-1]
             if p > 2 and hessian:
                 tab[:, :, 2:, 2] = b["k2"] * P[:, :, :-2]
             if hessian:
-                idx, K, t1, t2, sc = b["gather"], None, b["t1"], b["t2"], b["inv_scale"]
-            else:
-                K = b["K1"]
-                idx, t1, t2, sc = b["gather1"], b["t1"][:, :, :K], b["t2"][:, :, :K], b["inv_scale"][:, :K]
+                idx, t1, t2, sc = b["gather"], b["t1"], b["t2"], b["inv_scale"]
+            else:  # value and gradient only: t2 = t1 for these patterns
+                idx, t1, t2, sc = b["gather1"], b["t1_1"], None, b["inv_scale_1"]
             if D:
                 G = tab.ravel()[idx]  # (D, g, T, K)
                 terms = G[0]
@@ -220,7 +221,8 @@ class PathFit:
                 terms = np.ones(idx.shape[1:4])  # (g, T, K)
             R = (b["coef"] @ terms) * sc[:, None, :]  # (g, Mg, K)
             out[t1] = R
-            out[t2] = R
+            if t2 is not None:
+                out[t2] = R
         L = out[:m]
         dL = out[sL: sL + sg].reshape(m + 1, n + 1)[:m, :n]
         if not hessian:
