@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from muscleik.cli import main
 
 
@@ -45,8 +47,9 @@ def test_statics_squat_depth_checked(capsys):
     assert main(["statics", "--pose", "squat", "--depth", "5"]) == 2
     assert "--depth 5: no squat with the feet flat" in capsys.readouterr().err
     for bad in ("nan", "-0.1", "inf"):
-        assert main(["statics", "--pose", "squat", "--depth", bad]) == 2
-        assert "--depth" in capsys.readouterr().err
+        with pytest.raises(SystemExit) as e:
+            main(["statics", "--pose", "squat", "--depth", bad])
+        assert e.value.code == 2 and "argument --depth" in capsys.readouterr().err
 
 
 def test_statics_squat_warns_about_joints_past_the_model_limits(capsys):
@@ -63,3 +66,39 @@ def test_statics_squat_warns_about_joints_past_the_model_limits(capsys):
     hi = float(m.m.jnt_range[m.m.joint("ankle_angle_r").id][1])
     ankle = [w for w in out["warnings"] if w.startswith("ankle_angle_r")]
     assert ankle and f"{hi:.3f}" in ankle[0] and "warning: ankle_angle_r" in cap.err
+
+
+def _numeric_options():
+    import argparse
+
+    from muscleik.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, sp in sub.choices.items():
+        required = [a for a in sp._actions if not a.option_strings and a.dest != "help"]
+        for a in sp._actions:
+            if a.option_strings and a.type is not None and a.type not in (str,) and getattr(a.type, "__module__", "") != "pathlib":
+                yield name, a, [list(r.choices)[0] if r.choices else "x" for r in required]
+
+
+def test_every_numeric_option_is_checked_by_the_parser(capsys):
+    """The CLI fuzz: every option that takes a number refuses nan, inf and text as a usage error
+    naming the option (exit 2), before any work starts."""
+    from muscleik.cli import main
+    from muscleik.cli_types import CHECKED
+
+    seen = 0
+    for name, action, positional in _numeric_options():
+        if action.type in (float, int):
+            pytest.fail(f"{name} {action.option_strings[-1]} takes an unchecked {action.type.__name__}")
+        if action.type not in CHECKED:
+            continue
+        seen += 1
+        opt = action.option_strings[-1]
+        extra = ["--input", "trajectory:squat"] if name == "run" else []
+        for bad in ("nan", "inf", "-inf", "1e999", "ten"):
+            with pytest.raises(SystemExit) as e:
+                main([name, *positional, *extra, f"{opt}={bad}"])
+            assert e.value.code == 2, (name, opt, bad)
+            assert f"argument {opt}" in capsys.readouterr().err, (name, opt, bad)
+    assert seen >= 20

@@ -661,8 +661,9 @@ def test_cli_run_argument_errors_are_messages(tmp_path, any_ik, capsys):
     assert main(["run", "dynamixel_leg", "--sim", "--input", "udp:99999"]) == 2
     assert "0..65535" in capsys.readouterr().err
     for flag, value in (("--speed", "0"), ("--speed", "nan"), ("--rate", "-5"), ("--duration", "inf")):
-        assert main(["run", "dynamixel_leg", "--sim", "--input", "trajectory:squat", flag, value]) == 2
-        assert f"{flag} must be a finite number > 0" in capsys.readouterr().err
+        with pytest.raises(SystemExit) as e:
+            main(["run", "dynamixel_leg", "--sim", "--input", "trajectory:squat", flag, value])
+        assert e.value.code == 2 and f"argument {flag}: expected a" in capsys.readouterr().err
 
 
 def test_cli_run_help_lists_every_input(capsys):

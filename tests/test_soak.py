@@ -225,4 +225,6 @@ def test_cli_soak_needs_a_part(capsys):
     from muscleik.cli import main
 
     assert main(["soak"]) == 2 and "nothing to run" in capsys.readouterr().err
-    assert main(["soak", "--fuzz", "-1"]) == 2
+    with pytest.raises(SystemExit) as e:
+        main(["soak", "--fuzz", "-1"])
+    assert e.value.code == 2

@@ -6,12 +6,13 @@ import json
 import signal
 import sys
 import threading
+from muscleik.cli_types import positive_int
 
 
 def register(sub) -> None:
     s = sub.add_parser("scan", help="list the Dynamixel servos that answer on a port (broadcast ping)")
     s.add_argument("--port", required=True, help="serial device, e.g. /dev/ttyUSB0")
-    s.add_argument("--baud", type=int, default=4_000_000, help="bit/s (default 4000000)")
+    s.add_argument("--baud", type=positive_int, default=4_000_000, help="bit/s (default 4000000)")
     s.add_argument("--json", action="store_true", help='print [{"id", "model_number", "model"}] as JSON')
     s.set_defaults(func=cmd_scan)
 
@@ -20,7 +21,7 @@ def register(sub) -> None:
     d = kinds.add_parser("dynamixel", help="Dynamixel Protocol 2.0 servos on a pseudo-terminal")
     d.add_argument("--ids", default="1-12", help="servo IDs, e.g. 1-12 or 1,3,5-7 (default 1-12)")
     d.add_argument("--model", default="XM430-W350", help="servo model (default XM430-W350)")
-    d.add_argument("--baud", type=int, default=4_000_000, help="nominal bit/s (a pty ignores it)")
+    d.add_argument("--baud", type=positive_int, default=4_000_000, help="nominal bit/s (a pty ignores it)")
     d.add_argument("--fault", action="append", default=[], metavar="KIND:id=N[:at=S][:k=v]",
                    help="inject a fault, e.g. no-reply:id=3:at=2.0, delay:id=2:ms=5, "
                         "hw-error:id=4:at=1.5:bits=overload, bad-crc:id=1, unplug:id=5:at=3 (repeatable)")

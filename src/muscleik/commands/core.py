@@ -7,12 +7,13 @@ import sys
 import time
 
 from muscleik.strict_json import dumps
+from muscleik.cli_types import non_negative_float
 
 
 def register(sub) -> None:
     p = sub.add_parser("statics", help="static optimisation at a posture: muscle and ground forces")
     p.add_argument("--pose", choices=("stand", "squat"), default="stand")
-    p.add_argument("--depth", type=float, default=0.15, help="pelvis drop of the squat pose, m")
+    p.add_argument("--depth", type=non_negative_float, default=0.15, help="pelvis drop of the squat pose, m")
     p.add_argument("--load", action="append", default=[], metavar="SEGMENT=KG", help="added mass, e.g. chest=40")
     p.add_argument("--force", action="append", default=[], metavar="SEGMENT=FX,FY,FZ",
                    help="external force on a segment, N in the world frame (x forward, z up)")

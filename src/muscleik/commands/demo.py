@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from muscleik.strict_json import dumps
+from muscleik.cli_types import positive_float
 
 
 def register(sub) -> None:
@@ -25,8 +26,8 @@ def register(sub) -> None:
     p.add_argument("--criterion", choices=("muscle", "min_norm", "weighted"), default="muscle")
     p.add_argument("--model", default=None, metavar="NAME|PATH",
                    help="musculoskeletal model: myolegs (default), myolegs_abdomen, or a MuJoCo XML path")
-    p.add_argument("--rate", type=float, default=100.0, help="loop rate, Hz")
-    p.add_argument("--duration", type=float, default=10.0, help="seconds")
+    p.add_argument("--rate", type=positive_float, default=100.0, help="loop rate, Hz")
+    p.add_argument("--duration", type=positive_float, default=10.0, help="seconds")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

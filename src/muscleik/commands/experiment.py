@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from muscleik.strict_json import dumps
+from muscleik.cli_types import non_negative_float, positive_float, positive_int
 
 
 def register(sub) -> None:
@@ -15,13 +16,13 @@ def register(sub) -> None:
                    help="squat-loads: the squat at 0 and 40 kg (--load SEGMENT=KG sets the load) side by side, "
                         "and whether the paper's two results hold; squat-cycle: down the depth and back up "
                         "--cycles times, and how the body ends up against its start posture")
-    p.add_argument("--cycles", type=int, default=3, help="squat-cycle: how many times down and back up")
+    p.add_argument("--cycles", type=positive_int, default=3, help="squat-cycle: how many times down and back up")
     p.add_argument("--ik", type=Path, default=None, metavar="MOT",
                    help="walk-residuals: an OpenSim IK result (.mot); the pelvis residual of that walk on --model")
     p.add_argument("--grf", type=Path, default=None, metavar="MOT", help="walk-residuals: its external-loads file (.mot)")
     p.add_argument("--load", default=None, metavar="SEGMENT=KG", help="added mass, e.g. chest=40")
-    p.add_argument("--depth", type=float, default=None, help="pelvis travel, m (default 0.28 squat, 0.10 forward)")
-    p.add_argument("--step", type=float, default=0.01, help="pelvis travel per frame, m")
+    p.add_argument("--depth", type=positive_float, default=None, help="pelvis travel, m (default 0.28 squat, 0.10 forward)")
+    p.add_argument("--step", type=positive_float, default=0.01, help="pelvis travel per frame, m")
     p.add_argument("--criterion", choices=("muscle", "min_norm", "weighted"), default="muscle")
     p.add_argument("--ground", choices=("contact", "prescribed"), default="contact")
     p.add_argument("--weight", choices=("newton", "normalised"), default="newton")
@@ -29,8 +30,8 @@ def register(sub) -> None:
     p.add_argument("--pelvis-orientation", choices=("free", "fixed"), default="free")
     p.add_argument("--joint-limits", choices=("on", "off"), default="on")
     p.add_argument("--lower-rows", choices=("hard", "off"), default="hard", help="the f ≥ f_min force-bound rows")
-    p.add_argument("--heel-pad", type=float, default=0.0, metavar="M", help="compliant heel pad thickness, m (0 = rigid)")
-    p.add_argument("--heel-spring", type=float, default=0.0, metavar="N/M",
+    p.add_argument("--heel-pad", type=non_negative_float, default=0.0, metavar="M", help="compliant heel pad thickness, m (0 = rigid)")
+    p.add_argument("--heel-spring", type=non_negative_float, default=0.0, metavar="N/M",
                    help="with --heel-pad: the pad is a preloaded spring of this stiffness (0 = force-capacity pad)")
     p.add_argument("--complementarity", choices=("on", "off"), default="on",
                    help="a foot point carrying force cannot leave the floor within one IK step")

@@ -12,6 +12,7 @@ from muscleik.strict_json import dumps
 # The `mocap:CLIP` input of `muscleik run`: registered here because every command module is
 # imported when the parser is built (muscleik.inputs has no hook for optional sources).
 import muscleik.retarget.source  # noqa: F401
+from muscleik.cli_types import finite_float, non_negative_float, positive_float, positive_int
 
 
 def register(sub) -> None:
@@ -24,22 +25,22 @@ def register(sub) -> None:
                    help="only check MAP against the clip: markers used, missing and unused (no retargeting)")
     p.add_argument("--grf", default=None, metavar="FILE",
                    help="force plates (.mot/.sto external loads or .c3d): stance from the plates")
-    p.add_argument("--grf-threshold", type=float, default=20.0, metavar="N", help="loaded-plate force (default 20 N)")
-    p.add_argument("--treadmill-speed", type=float, default=None, metavar="M_S",
+    p.add_argument("--grf-threshold", type=non_negative_float, default=20.0, metavar="N", help="loaded-plate force (default 20 N)")
+    p.add_argument("--treadmill-speed", type=finite_float, default=None, metavar="M_S",
                    help="belt speed (m/s; 0: overground); default: estimated from the feet")
     p.add_argument("--reference", default=None, metavar="FILE",
                    help="OpenSim IK .mot of the same clip: hip, knee and ankle angles compared in summary.json")
-    p.add_argument("--cutoff", type=float, default=6.0, metavar="HZ",
+    p.add_argument("--cutoff", type=positive_float, default=6.0, metavar="HZ",
                    help="low-pass cut-off of the postures before the inverse dynamics (default 6 Hz)")
     p.add_argument("--no-dynamics", action="store_true", help="no inverse dynamics (static muscle forces)")
     p.add_argument("--no-video", action="store_true", help="do not write the video of the result")
     p.add_argument("--criterion", choices=("muscle", "min_norm"), default="muscle")
     p.add_argument("--model", default=None, metavar="NAME|PATH",
                    help="musculoskeletal model: myolegs (default), myolegs_abdomen, or a MuJoCo XML path")
-    p.add_argument("--scale", type=float, default=None, help="clip length unit in metres (BVH default 0.01)")
+    p.add_argument("--scale", type=positive_float, default=None, help="clip length unit in metres (BVH default 0.01)")
     p.add_argument("--no-fit", action="store_true", help="do not scale the clip to the model's segment lengths")
     p.add_argument("--no-plot", action="store_true")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes for a folder")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel processes for a folder")
     p.add_argument("--scheduler", default=None, metavar="ADDR", help="Dask scheduler address for a folder")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_retarget)

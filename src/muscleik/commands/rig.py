@@ -14,8 +14,9 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from muscleik.strict_json import dumps
+from muscleik.cli_types import positive_float
 from muscleik.rig import ConfigError, RigConfig, calibration_document, calibration_path_for, load_rig, write_calibration
+from muscleik.strict_json import dumps
 
 EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
 CRITERIA = ("muscle", "min_norm", "weighted")  # the IK's loop criteria
@@ -269,9 +270,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--input", required=True,
                    help="trajectory:NAME|PATH, mocap:CLIP[?speed=S], gamepad[:/dev/input/eventN|:MAPPING.yaml], "
                         "spacemouse, udp[:PORT] (udp:0 picks a free port and prints it)")
-    p.add_argument("--duration", type=float, help="seconds to run (default: until the input finishes)")
-    p.add_argument("--speed", type=float, default=None, help="playback speed of trajectory/mocap inputs (1 = real time)")
-    p.add_argument("--rate", type=float, help="loop rate in Hz (default: the rig's)")
+    p.add_argument("--duration", type=positive_float, help="seconds to run (default: until the input finishes)")
+    p.add_argument("--speed", type=positive_float, default=None, help="playback speed of trajectory/mocap inputs (1 = real time)")
+    p.add_argument("--rate", type=positive_float, help="loop rate in Hz (default: the rig's)")
     p.add_argument("--record", help="CSV file: every tick's targets, posture, commands and measured state")
     p.add_argument("--sim-fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault into the twin, e.g. no-reply:id=3:at=2.0 (repeatable)")
@@ -279,8 +280,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", default=None, metavar="NAME|PATH",
                    help="musculoskeletal model: myolegs (default), myolegs_abdomen, or a MuJoCo XML path")
     p.add_argument("--allow-torque-on", action="store_true", help="take over a rig whose torque is already on")
-    p.add_argument("--hold-after", type=float, default=0.1, help="stale input: hold after this many s")
-    p.add_argument("--park-after", type=float, default=1.0, help="stale input: ramp to parking after this many s")
+    p.add_argument("--hold-after", type=positive_float, default=0.1, help="stale input: hold after this many s")
+    p.add_argument("--park-after", type=positive_float, default=1.0, help="stale input: ramp to parking after this many s")
     p.add_argument("--view", action="store_true",
                    help="operator window: IK posture, the rig's measured posture, pelvis target, support polygon "
                         "(needs a display; without one the run says so and carries on)")
@@ -292,7 +293,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "through its range by hand; Ctrl-C writes <config>.calibration.yaml.")
     c.add_argument("config", help="rig config: a path or a shipped name")
     c.add_argument("--sim", action="store_true", help="calibrate the simulated twin (needs --output)")
-    c.add_argument("--duration", type=float, help="stop after this many seconds instead of Ctrl-C")
+    c.add_argument("--duration", type=positive_float, help="stop after this many seconds instead of Ctrl-C")
     c.add_argument("--output", help="calibration file (default: next to the config)")
     c.add_argument("--json", action="store_true", help="print the calibration as JSON")
     c.set_defaults(func=cmd_calibrate)

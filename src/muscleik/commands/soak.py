@@ -7,6 +7,7 @@ import math
 import sys
 
 from muscleik.strict_json import dumps
+from muscleik.cli_types import any_int, non_negative_float, non_negative_int
 
 
 def register(sub) -> None:
@@ -14,14 +15,14 @@ def register(sub) -> None:
                        description="Random cases at scale through the emulator, the drivers, the UDP input, the "
                                    "safety filter and the loop on the simulated rigs. Exit status 0 when every "
                                    "figure that must be 0 is 0, 1 otherwise. Figures: docs/reliability.md.")
-    p.add_argument("--fuzz", type=int, default=0, metavar="N",
+    p.add_argument("--fuzz", type=non_negative_int, default=0, metavar="N",
                    help="N mutated Protocol 2.0 packets, N corrupted status streams, N CAN frames, N UDP datagrams")
-    p.add_argument("--safety", type=int, default=0, metavar="N", help="N random cases through the safety filter")
-    p.add_argument("--faults", type=float, default=0.0, metavar="MINUTES", help="random fault runs for MINUTES")
-    p.add_argument("--kill", type=int, default=0, metavar="N", help="N recording runs killed with SIGKILL")
-    p.add_argument("--stress", nargs="?", type=float, const=20.0, default=0.0, metavar="SECONDS",
+    p.add_argument("--safety", type=non_negative_int, default=0, metavar="N", help="N random cases through the safety filter")
+    p.add_argument("--faults", type=non_negative_float, default=0.0, metavar="MINUTES", help="random fault runs for MINUTES")
+    p.add_argument("--kill", type=non_negative_int, default=0, metavar="N", help="N recording runs killed with SIGKILL")
+    p.add_argument("--stress", nargs="?", type=non_negative_float, const=20.0, default=0.0, metavar="SECONDS",
                    help="the loop at 200 Hz against a busy process per core (default 20 s)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=any_int, default=0)
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.set_defaults(func=cmd_soak)
 
