@@ -451,8 +451,9 @@ def test_cli_retarget_argument_errors_before_work(tmp_path, capsys, monkeypatch)
     existing.write_text("x")
     assert main(["retarget", str(clip), "-o", str(existing)]) == 2
     assert "exists and is not a folder" in capsys.readouterr().err
-    assert main(["retarget", str(clip), "-o", str(tmp_path / "out"), "--scale", "-1"]) == 2
-    assert "--scale" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["retarget", str(clip), "-o", str(tmp_path / "out"), "--scale", "-1"])
+    assert e.value.code == 2 and "argument --scale" in capsys.readouterr().err
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
