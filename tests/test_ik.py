@@ -348,6 +348,18 @@ def test_short_squat_cycle_comes_back_to_standing(model):
     assert c["end_joint_max_diff_rad"] <= np.radians(2.0)
 
 
+def test_posture_term_leaves_the_muscle_criterion_its_own_posture(model):
+    # Pelvis 10 cm forward: the muscle criterion leans about the ankles with the heels down (the
+    # ankle strategy), min_norm lifts them. A posture term that outweighs Σ(Δf)² makes the two
+    # alike (it did at weight 0.3), so this fails if the default relaxation takes over the criterion.
+    heels = {}
+    for crit in ("muscle", "min_norm"):
+        run = ex.run_experiment("pelvis-forward", depth=0.10, config=IKConfig(criterion=crit), model=model)
+        heels[crit] = max(ex.summary(run)["heel_rise_m"].values())
+    assert heels["muscle"] <= 0.002, heels
+    assert heels["min_norm"] >= heels["muscle"] + 0.008, heels
+
+
 
 @pytest.mark.parametrize("criterion", ["min_norm", "weighted"])
 def test_baseline_criteria_report_the_statics_of_their_postures(model, criterion):

@@ -84,7 +84,10 @@ class IKConfig:
     contact_complementarity: bool = True  # loaded foot points cannot lift within a step
     balance: str = "static"  # "static" | "dynamic"
     root_residual_weight: tuple[float, float] = (10.0, 10.0)  # N, N·m: residual scale in "dynamic" balance
-    posture_weight: float = 0.3  # relative to the criterion's mean curvature (unit), per rad²
+    # Relative to the criterion's mean curvature (unit), per rad². 0.02 is the smallest tried that
+    # brings a squat back to standing; 0.3 did too, but outweighed Σ(Δf)² in the flattest
+    # directions (the muscle criterion then leaned forward with the heels up like min_norm).
+    posture_weight: float = 0.02
     effort_weight: float = 0.0  # relative: step along −∇E/E (the envelope-theorem effort gradient)
     heel_down_candidate: bool = False  # `IK.solve` stuck with a heel up tries the heels down, kept if E is lower
 
