@@ -405,3 +405,23 @@ def test_heels_down_candidate_is_kept_only_where_it_lowers_the_static_effort(mod
     assert on.statics.cost <= off.statics.cost * (1 + 1e-9)  # never a posture of higher effort
     assert on.pelvis_error <= off.pelvis_error + 1e-4  # nor farther from the pelvis target
     assert on.iterations > off.iterations  # the candidate was tried
+
+
+def test_height_task_squat_gives_both_paper_results_with_the_default_posture_term(model):
+    # Documented outcome (docs/experiments.md, "Both results with a pelvis height task"): with the
+    # pelvis free fore-aft, unloaded heels rise at the ankle limit, 40 kg keeps them down with the
+    # COM nearer the heels; min_norm under the same levels lifts the loaded heels. It depends on
+    # the posture weight (it fails at 0 and at 0.3), so a change of the relaxation shows up here.
+    cfg = IKConfig(pelvis="height")
+    s0 = ex.summary(ex.run_experiment("squat", config=cfg, model=model))
+    s40 = ex.summary(ex.run_experiment("squat", config=cfg, model=model, load_kg=40.0))
+    mn = ex.summary(ex.run_experiment("squat", config=IKConfig(pelvis="height", criterion="min_norm"), model=model,
+                                      load_kg=40.0))
+    model.set_loads([])
+    for s in (s0, s40):
+        assert s["toe_drift_m"] <= 0.002 and s["com_in_polygon_all_frames"] and s["statics_infeasible_frames"] == 0
+        assert s["pelvis_error_m"] <= 0.001
+    assert max(s0["heel_rise_m"].values()) >= 0.020  # (1)
+    assert max(s40["heel_rise_m"].values()) <= 0.005  # (2): heels down under the load
+    assert s0["com_ap_m"] - s40["com_ap_m"] >= 0.01  # and the COM nearer the heels
+    assert max(mn["heel_rise_m"].values()) >= 0.020  # the criterion decides it, not the levels
