@@ -102,13 +102,14 @@ class MitRanges:
 
 
 # Published ranges per model. They are firmware settings, not physics: check your firmware.
-# CubeMars values: AK-series driver manual, MIT-mode limits table (original Cheetah-derived
-# firmware, 6-byte reply). Damiao values: the factory defaults of the DM4310 in MIT mode
-# (PMAX/VMAX/TMAX are user-settable in Damiao's tool), 8-byte reply with status nibble.
+# CubeMars values: AK Series Actuator Driver Manual V1.0.8, section 5.3, MIT-mode limits table
+# (compared one by one; 6-byte reply). Damiao values: the DM-J4310-2EC V1.1 default PMAX/VMAX/
+# TMAX (user-settable in Damiao's tool), 8-byte reply with status nibble; its kp/kd ranges and
+# the AK80-9-v3 ranges are assumed, not confirmed from a document (docs/can.md names the sources).
 PRESETS: dict[str, MitRanges] = {
     "AK80-9": MitRanges(12.5, 50.0, 18.0, reply="mit6", source="CubeMars AK80-9, original firmware"),
     "AK80-9-v3": MitRanges(12.5, 50.0, 18.0, reply="ak8",
-                           source="CubeMars AK80-9, firmware with temperature/error bytes (assumed same ranges)"),
+                           source="CubeMars AK80-9, firmware with temperature/error bytes (ranges assumed, not confirmed)"),
     "AK10-9": MitRanges(12.5, 50.0, 65.0, reply="mit6", source="CubeMars AK10-9 V1.1, original firmware"),
     "AK60-6": MitRanges(12.5, 45.0, 15.0, reply="mit6", source="CubeMars AK60-6, original firmware"),
     "AK70-10": MitRanges(12.5, 50.0, 25.0, reply="mit6", source="CubeMars AK70-10, original firmware"),
