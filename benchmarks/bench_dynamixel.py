@@ -13,31 +13,40 @@ import numpy as np
 N_SERVOS = 12
 CYCLES = 2000
 WARMUP = 100
+TIMEOUT_MS = 50.0  # reply timeout of the driver in the bench
 
 
 def _cycle_ms(mode: str, cycles: int = CYCLES) -> dict:
     from muscleik.drivers import ActuatorSpec, create_bus
+    from muscleik.drivers.bus import NoReply
     from muscleik.sim import start_twin
 
     acts = [ActuatorSpec(i, max_velocity=6.0) for i in range(1, N_SERVOS + 1)]
     with start_twin("dynamixel", acts, mode=mode) as twin:
         scheduling = twin.scheduling
-        with create_bus("dynamixel", acts, timeout_ms=50.0, signal_handlers=False, **twin.bus_params) as bus:
+        with create_bus("dynamixel", acts, timeout_ms=TIMEOUT_MS, signal_handlers=False, **twin.bus_params) as bus:
             bus.configure()  # return delay time 0
             bus.sync_goal_to_present()
             bus.enable_torque()
             times = np.empty(cycles)
             goal = np.zeros(N_SERVOS)
+            no_reply = 0
             for k in range(WARMUP + cycles):
                 goal[:] = 0.3 * np.sin(k * 0.01)
                 t0 = time.perf_counter()
-                bus.write_positions(goal)
-                bus.read_state()
+                try:
+                    bus.write_positions(goal)
+                    bus.read_state()
+                except NoReply:
+                    # A reply later than the timeout (seen about once in 10⁴–10⁵ cycles): counted and
+                    # published, and the cycle's time kept (it includes the timeout), not a crash.
+                    no_reply += 1
                 if k >= WARMUP:
                     times[k - WARMUP] = time.perf_counter() - t0
     ms = times * 1e3
     return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)), "n": int(cycles),
-            "servos": N_SERVOS, "mode": mode, "max": float(ms.max()), "emulator_scheduling": scheduling}
+            "servos": N_SERVOS, "mode": mode, "max": float(ms.max()), "no_reply": no_reply,
+            "timeout_ms": TIMEOUT_MS, "emulator_scheduling": scheduling}
 
 
 def dxl_cycle_thread_ms() -> dict:
