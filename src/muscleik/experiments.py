@@ -181,10 +181,9 @@ def write_csv(run: Run, path: Path, top: int = 8) -> None:
 
 def write_plots(runs: dict, path: Path) -> None:
     """One PNG: heel height, ankle and knee angles, COM fore-aft, per criterion, vs pelvis travel."""
-    import matplotlib
+    from muscleik.view import agg_pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = agg_pyplot()
 
     fig, ax = plt.subplots(2, 2, figsize=(10, 7))
     for label, run in runs.items():
@@ -211,17 +210,16 @@ def write_plots(runs: dict, path: Path) -> None:
 def render_postures(runs: dict, path: Path, size=(360, 300)) -> str | None:
     """Start, middle and end postures of each run, side view, one row per run. Returns an error
     message instead of raising when no OpenGL context is available (plots are still written)."""
+    import mujoco
+
+    from muscleik.view import NoRenderer, agg_pyplot, offscreen_renderer
+
+    first = next(iter(runs.values()))
     try:
-        import mujoco
-
-        first = next(iter(runs.values()))
-        renderer = mujoco.Renderer(first.model.m, size[1], size[0])
-    except Exception as e:  # no GL on this machine
-        return f"no OpenGL context for rendering ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa"
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+        renderer = offscreen_renderer(first.model.m, size)
+    except NoRenderer as e:
+        return str(e)
+    plt = agg_pyplot()
 
     try:
         fig, ax = plt.subplots(len(runs), 3, figsize=(9, 3.2 * len(runs)), squeeze=False)

@@ -78,17 +78,16 @@ def render_loads(runs: dict, path: Path, size=(300, 380)) -> str | None:
     """The deepest posture of each run, side view, side by side (one row per criterion when the
     labels are `CRITERION, N kg`). Returns an error message instead of raising when no OpenGL
     context is available."""
+    import mujoco
+
+    from muscleik.view import NoRenderer, agg_pyplot, offscreen_renderer
+
+    first = next(iter(runs.values()))
     try:
-        import mujoco
-
-        first = next(iter(runs.values()))
-        renderer = mujoco.Renderer(first.model.m, size[1], size[0])
-    except Exception as e:  # no GL on this machine
-        return f"no OpenGL context for rendering ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa"
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+        renderer = offscreen_renderer(first.model.m, size)
+    except NoRenderer as e:
+        return str(e)
+    plt = agg_pyplot()
 
     rows = list(dict.fromkeys(label.split(",")[0] for label in runs))
     cols = max(sum(1 for lb in runs if lb.split(",")[0] == r) for r in rows)

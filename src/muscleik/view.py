@@ -29,6 +29,32 @@ _CHAINS = (("pelvis", "femur_r", "tibia_r", "talus_r", "calcn_r", "toes_r"),
            ("pelvis", "femur_l", "tibia_l", "talus_l", "calcn_l", "toes_l"))
 
 
+class NoRenderer(RuntimeError):
+    """No OpenGL context for offscreen rendering; the message says how to get one."""
+
+
+def offscreen_renderer(mjmodel, size: tuple[int, int]):
+    """MuJoCo's offscreen `Renderer` of `size` = (width, height) pixels for `mjmodel`; NoRenderer
+    when this machine gives no OpenGL context."""
+    import mujoco
+
+    try:
+        return mujoco.Renderer(mjmodel, size[1], size[0])
+    except Exception as e:  # no GL on this machine
+        raise NoRenderer(f"no OpenGL context for rendering ({type(e).__name__}: {e}); "
+                         "set MUJOCO_GL=egl or osmesa") from None
+
+
+def agg_pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def _camera():
     import mujoco
 
@@ -44,17 +70,13 @@ def render_strip(model, postures: Sequence[np.ndarray], labels: Sequence[str], p
                  size: tuple[int, int] = (360, 420)) -> str | None:
     """Render `postures` (independent coordinates of `model`, a `muscleik.model.Model`) side by
     side into the PNG `path`. Returns None, or why nothing was written (no OpenGL context)."""
+    import mujoco
+
     try:
-        import mujoco
-
-        renderer = mujoco.Renderer(model.m, size[1], size[0])
-    except Exception as e:  # no GL on this machine
-        return f"no OpenGL context for rendering ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa"
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+        renderer = offscreen_renderer(model.m, size)
+    except NoRenderer as e:
+        return str(e)
+    plt = agg_pyplot()
     try:
         d = mujoco.MjData(model.m)
         cam = _camera()
