@@ -39,6 +39,15 @@ def test_contact_jacobian_derivative_and_gravity_stiffness(loads):
         dT = _central(model, q, lambda s: s.tau_gravity)
         assert np.abs(kd.dJ_contact - dJ).max() <= REL_TOL * np.abs(dJ).max()
         assert np.abs(kd.dtau_gravity - dT).max() <= REL_TOL * np.abs(dT).max()
+        # The contractions the statics uses instead of the dense ∂J/∂θ, on a subset of points.
+        t = model.evaluate(q).kinematic_terms
+        rng = np.random.default_rng(3)
+        pts = np.array([0, 3, 4, 9])
+        F, nu = rng.normal(0, 100, (len(pts), 3)), rng.normal(0, 1, model.n)
+        K = np.tensordot(F, dJ[pts], axes=([0, 1], [0, 1]))
+        assert np.abs(t.force_stiffness(F, pts) - K).max() <= REL_TOL * np.abs(K).max()
+        Z = np.tensordot(nu, dJ[pts], axes=(0, 2))
+        assert np.abs(t.contracted_point_derivatives(nu, pts) - Z).max() <= REL_TOL * np.abs(Z).max()
         # Not vacuous: the knee coupling and the root rotations both contribute.
         assert np.abs(dT[:, model.index["knee_angle_r"]]).max() > 1.0
         assert np.abs(dJ[..., model.index["root_rx"]]).max() > 0.1

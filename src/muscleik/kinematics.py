@@ -125,28 +125,64 @@ class KinematicTerms:
         out[:, :, i, i] += diag
         return out
 
-    def gravity_stiffness(self, dJ_points: np.ndarray | None = None) -> np.ndarray:
+    def _stiffness(self, Y: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """(n, n) S[a, c] = ∂τ[a]/∂θ_c of a generalised force τ_j = Σ F·J_j(point) of world-fixed
+        forces, from Y (3, nv) = Σ J_j(point) × F and τ (nv,) in full dofs.
+
+        F·∂J_j/∂q_i is F·(ω_i × J_j) = ω_i·(J_j × F) = T[i, j] when i is an ancestor-or-self of j,
+        T[j, i] when j is a strict ancestor of i, 0 for dofs on different branches; the coupling
+        adds τ·∂G/∂θ on the diagonal."""
+        T = self.axes.T @ Y
+        anc = self.anc
+        W = np.where(anc, T, np.where(anc.T, T.T, 0.0))  # W[i, j] = ∂τ_j/∂q_i
+        G = self.G
+        S = G.T @ W.T @ G
+        S[np.diag_indices_from(S)] += tau @ self.curvature
+        return S
+
+    def gravity_stiffness(self) -> np.ndarray:
         """(n, n): S[a, c] = ∂τ_g[a]/∂θ_c, gravity on the model's bodies plus the loads."""
         g = self.gravity
-        # T[i, j] = g·(ω_i × V_j)
         V = self.V
-        Vxg = np.stack([V[1] * g[2] - V[2] * g[1], V[2] * g[0] - V[0] * g[2], V[0] * g[1] - V[1] * g[0]])
-        T = self.axes.T @ Vxg  # g·(ω_i × V_j) = ω_i·(V_j × g)
+        Y = np.stack([V[1] * g[2] - V[2] * g[1], V[2] * g[0] - V[0] * g[2], V[0] * g[1] - V[1] * g[0]])  # V_j × g
+        tau = g @ V
+        if len(self.load_wrench):
+            Yl, taul = _moments(self.J_points[self.n_contacts:], self.load_wrench)
+            Y, tau = Y + Yl, tau + taul
+        return self._stiffness(Y, tau)
+
+    def force_stiffness(self, F: np.ndarray, points: np.ndarray | None = None) -> np.ndarray:
+        """(n, n): K[a, c] = Σ_p F_p·∂J_θ[p, :, a]/∂θ_c, for world-fixed forces F (P', 3) on the
+        points `points` (indices; default all): the contraction of `point_jacobian_derivatives`
+        with forces, without building it."""
+        J = self.J_points if points is None else self.J_points[points]
+        return self._stiffness(*_moments(J, F))
+
+    def contracted_point_derivatives(self, nu: np.ndarray, points: np.ndarray | None = None) -> np.ndarray:
+        """(P', 3, n): Z[p, :, c] = Σ_a ν_a ∂J_θ[p, :, a]/∂θ_c, for weights ν (n,) over the
+        coordinates: the contraction of `point_jacobian_derivatives` with ν over its column
+        index, without building it. With u = G ν, Σ_j u_j ∂J_j/∂q_i = ω_i × Σ_{j: i anc j} u_j J_j
+        + (Σ_{j strict anc i} u_j ω_j) × J_i."""
+        J = self.J_points if points is None else self.J_points[points]
+        u = self.G @ nu
         anc = self.anc
-        # W[i, j] = ∂τ_j/∂q_i: T[i, j] when i is an ancestor-or-self of j, T[j, i] when j is a
-        # strict ancestor of i, 0 for dofs on different branches.
-        W = np.where(anc, T, np.where(anc.T, T.T, 0.0))
-        Hfull = W.T
-        tau_full = g @ self.V
-        G = self.G
-        S = G.T @ Hfull @ G
-        S[np.diag_indices_from(S)] += tau_full @ self.curvature
-        nl = len(self.load_wrench)
-        if nl:
-            if dJ_points is None:
-                dJ_points = self.point_jacobian_derivatives()
-            S += np.tensordot(self.load_wrench, dJ_points[self.n_contacts:], axes=([0, 1], [0, 1]))
-        return S
+        a = self.axes
+        S1 = (J * u) @ anc.T.astype(float)  # (P', 3, nv): Σ_j anc[i, j] u_j J_j
+        S2 = (a * u) @ (anc & ~anc.T).astype(float)  # (3, nv): Σ_j strict anc[j, i] u_j ω_j
+        Z = np.empty_like(S1)
+        Z[:, 0] = a[1] * S1[:, 2] - a[2] * S1[:, 1] + S2[1] * J[:, 2] - S2[2] * J[:, 1]
+        Z[:, 1] = a[2] * S1[:, 0] - a[0] * S1[:, 2] + S2[2] * J[:, 0] - S2[0] * J[:, 2]
+        Z[:, 2] = a[0] * S1[:, 1] - a[1] * S1[:, 0] + S2[0] * J[:, 1] - S2[1] * J[:, 0]
+        return Z @ self.G + (J @ self.curvature) * nu
+
+
+def _moments(J: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Y (3, nv) = Σ_p J_p[:, j] × F_p and τ (nv,) = Σ_p F_p·J_p[:, j] for point Jacobians J
+    (P, 3, nv) and forces F (P, 3)."""
+    P, _, nv = J.shape
+    Wt = (F.T @ J.reshape(P, 3 * nv)).reshape(3, 3, nv)  # Wt[c, b, j] = Σ_p F_pc J_pbj
+    Y = np.stack([Wt[2, 1] - Wt[1, 2], Wt[0, 2] - Wt[2, 0], Wt[1, 0] - Wt[0, 1]])
+    return Y, Wt[0, 0] + Wt[1, 1] + Wt[2, 2]
 
 
 @dataclass(frozen=True)
@@ -159,4 +195,4 @@ class KinematicDerivatives:
     @classmethod
     def from_terms(cls, t: KinematicTerms) -> "KinematicDerivatives":
         dJ = t.point_jacobian_derivatives()
-        return cls(dJ[: t.n_contacts], t.gravity_stiffness(dJ))
+        return cls(dJ[: t.n_contacts], t.gravity_stiffness())

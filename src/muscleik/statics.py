@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 import scipy.linalg
 
+from muscleik.kinematics import KinematicTerms
 from muscleik.model import GRAVITY, SIDE_NAMES, SIDES, Model, State
 
 GROUND_MODELS = ("contact", "prescribed")
@@ -114,8 +115,19 @@ class ProblemDerivatives:
     dbound: np.ndarray  # (len(coords), nx)
     dA_dense: np.ndarray | None = None  # (len(coords), rows, nx), or built from the factors:
     length_hessian: np.ndarray | None = None  # (muscles, n, n) ∂²L/∂θ²: muscle block of dA[j] = −H[:, :, c]ᵀ
-    contact_dJ: np.ndarray | None = None  # (k', 3, n, len(coords)) of the points with pyramid columns
+    kinematics: KinematicTerms | None = None  # the contact Jacobians' derivatives, contracted on demand
+    points: np.ndarray | None = None  # (k',) contact points with pyramid columns, in column order
     friction_basis: np.ndarray | None = None  # (3, 4) pyramid edges D
+    _contact_dJ: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def contact_dJ(self) -> np.ndarray:
+        """(k', 3, n, len(coords)) ∂J/∂θ_c of the points with pyramid columns (built on first use:
+        the step itself only needs its contractions, `dA_x` and `nu_dA`)."""
+        if self._contact_dJ is None:
+            dJ = self.kinematics.point_jacobian_derivatives()[: self.kinematics.n_contacts]
+            self._contact_dJ = dJ[self.points][..., self.coords]
+        return self._contact_dJ
 
     @property
     def dA(self) -> np.ndarray:
@@ -125,7 +137,7 @@ class ProblemDerivatives:
             n, nm = self.length_hessian.shape[1], self.n_muscles
             dA = np.zeros((nc, nr, nx))
             dA[:, :n, :nm] = -self.length_hessian[:, :, self.coords].transpose(2, 1, 0)
-            k = self.contact_dJ.shape[0]
+            k = len(self.points)
             if k:
                 blocks = self.contact_dJ.transpose(3, 2, 0, 1) @ self.friction_basis  # (nc, n, k', 4)
                 dA[:, :n, nm:nm + 4 * k] = blocks.reshape(nc, n, 4 * k)
@@ -140,11 +152,12 @@ class ProblemDerivatives:
         n, nm = self.length_hessian.shape[1], self.n_muscles
         out = np.zeros((len(self.coords), len(self.b)))
         Hv = (v[:nm] @ self.length_hessian.reshape(nm, n * n)).reshape(n, n)  # Σ_i v_i ∂²L_i
-        out[:, :n] = -Hv[:, self.coords].T
-        k = self.contact_dJ.shape[0]
+        k = len(self.points)
         if k:
+            # Σ_p F_p·∂J_p/∂θ with the points' forces F = D β: the generalised force's stiffness
             F = v[nm:nm + 4 * k].reshape(k, 4) @ self.friction_basis.T  # (k', 3) point forces
-            out[:, :n] += np.tensordot(F, self.contact_dJ, axes=([0, 1], [0, 1])).T
+            Hv = Hv - self.kinematics.force_stiffness(F, self.points)
+        out[:, :n] = -Hv[:, self.coords].T
         return out
 
     def nu_dA(self, nu: np.ndarray) -> np.ndarray:
@@ -152,11 +165,12 @@ class ProblemDerivatives:
         if self.dA_dense is not None:
             return nu @ self.dA_dense
         n, nm = self.length_hessian.shape[1], self.n_muscles
-        k = self.contact_dJ.shape[0]
+        k = len(self.points)
         out = np.zeros((len(self.coords), len(self.x)))
-        out[:, :nm] = -np.tensordot(nu[:n], self.length_hessian[:, :, self.coords], axes=(0, 1)).T
+        # Σ_a ν_a ∂²L_i/∂θ_a∂θ_c = (∂²L_i ν)_c: the Hessians are symmetric
+        out[:, :nm] = -(self.length_hessian @ nu[:n])[:, self.coords].T
         if k:
-            nJ = np.tensordot(nu[:n], self.contact_dJ, axes=(0, 2))  # (k', 3, nc)
+            nJ = self.kinematics.contracted_point_derivatives(nu[:n], self.points)[..., self.coords]  # (k', 3, nc)
             out[:, nm:nm + 4 * k] = (nJ.transpose(2, 0, 1) @ self.friction_basis).reshape(-1, 4 * k)
         return out
 
@@ -724,17 +738,16 @@ class Statics:
         cs = np.asarray(coords, int)
         nc = len(cs)
         H = m.length_hessian(st.q)  # (nmus, n, n)
-        kd = st.kinematic_derivatives()
-        pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)
-        dJ = kd.dJ_contact[pts][..., cs]  # (k', 3, n, nc): the pyramid columns are J_iᵀ D
+        kin = st.kinematic_terms
+        pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)  # pyramid columns J_iᵀ D
         db = np.zeros((nc, nr))
-        db[:, :n] = -kd.dtau_gravity[:, cs].T
+        db[:, :n] = -kin.gravity_stiffness()[:, cs].T
         Jc = st.J_contact
         if self.heel_spring > 0:
             # b −= Σ_heels J_kᵀ F_k with F_k,z = k_s·max(0, pad − z_k)
-            F = self.heel_spring_forces(st)[:, 2]
+            F = self.heel_spring_forces(st)
             on = self._is_heel & (st.contact_pos[:, 2] < self.heel_pad)
-            db[:, :n] -= np.einsum("k,kac->ca", F, kd.dJ_contact[:, 2][..., cs])
+            db[:, :n] -= kin.force_stiffness(F, np.arange(len(F)))[:, cs].T
             dF = -self.heel_spring * np.where(on[:, None], Jc[:, 2, cs], 0.0)  # (k, nc)
             db[:, :n] -= (Jc[:, 2, :].T @ dF).T
         if nr > n:  # active heel-pad capacity rows k·(pad − z), in the order `_ineq` makes them
@@ -744,7 +757,7 @@ class Statics:
         dbound[:, :nm] = np.where(at_lower[:nm], st.df_min_dL, st.df_max_dL) * -st.B[cs]
         return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
                                   n_muscles=nm, hessian=self._hessian(nx, nm, res.residual_weight), db=db, dbound=dbound,
-                                  length_hessian=H, contact_dJ=dJ, friction_basis=self.D)
+                                  length_hessian=H, kinematics=kin, points=pts, friction_basis=self.D)
 
     def effort_gradient(self, q: np.ndarray, res: StaticsResult, st: State | None = None,
                         derivs: ProblemDerivatives | None = None) -> np.ndarray:

@@ -107,10 +107,22 @@ def stack(H: np.ndarray, f: np.ndarray, rows: Sequence[Rows]) -> StackedQP:
             ends.append(count)
         if not levels or r.level != levels[-1]:
             levels.append(r.level)
-        s = np.broadcast_to(np.asarray(r.scale, float), (len(r),))
-        A.append(r.G * s[:, None])
-        bl.append(r.lo * s)
-        bu.append(r.hi * s)
+        s = r.scale
+        if isinstance(s, (int, float)):
+            # A scalar (most rows: 1.0, which needs no product at all) skips the broadcast.
+            if s == 1.0:
+                A.append(r.G)
+                bl.append(r.lo)
+                bu.append(r.hi)
+            else:
+                A.append(r.G * s)
+                bl.append(r.lo * s)
+                bu.append(r.hi * s)
+        else:
+            s = np.broadcast_to(np.asarray(s, float), (len(r),))
+            A.append(r.G * s[:, None])
+            bl.append(r.lo * s)
+            bu.append(r.hi * s)
         count += len(r)
     if levels and levels[0] != top:  # the simple bounds form a level of their own
         ends.insert(0, n)
