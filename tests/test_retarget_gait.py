@@ -275,3 +275,53 @@ def test_pelvis_list_fix_evens_the_knees(walk, model):
         col = model.nq_root + model.index[f"knee_angle_{s}"] - model.n_root
         off[s] = float(np.mean(np.degrees(walk.q[:, col]) + np.interp(t, ref.time, ref.column(f"knee_angle_{s}"))))
     assert abs(off["r"] - off["l"]) < 5.0
+
+
+# ------------------------------------------------------------------ a real overground walk end to end
+RAJ, RAJ_IK = DATA / "rajagopal_walk_legs.trc", DATA / "rajagopal_walk_ik.mot"
+
+
+def test_rajagopal_map_fits_the_overground_walk():
+    from muscleik.retarget.mapping import default_mapping_for
+
+    clip = read_clip(RAJ)
+    assert default_mapping_for(clip) == "opensim_rajagopal"
+    rep = check_map("opensim_rajagopal", clip)
+    assert rep["ok"] and not rep["missing"] and rep["unused"] == ["S2"] and len(rep["used"]) == 14
+    # the full file's upper-body markers and clusters are left unused, none is missing
+    full = check_map("opensim_rajagopal", read_clip(DATA / "rajagopal_walk_excerpt.trc"))
+    assert full["ok"] and "R.TH1" in full["unused"] and "R.Shoulder" in full["unused"]
+
+
+@pytest.fixture(scope="module")
+def overground(model):
+    return retarget(RAJ, model, RetargetOptions(criterion="min_norm", reference=str(RAJ_IK)))
+
+
+def test_real_overground_walk_moves_and_is_tracked(overground):
+    s = overground.summary()
+    assert s["map"] == "opensim_rajagopal" and s["frames"] == 238
+    assert s["pelvis_rmse_m"] <= 0.02 and s["foot_rmse_m"] <= 0.02 and s["frames_not_ok"] == 0
+    assert s["treadmill_speed_m_s"] == 0.0  # overground: no belt
+    # it walks: the pelvis progresses about 2.8 m (scaled) over the clip, every frame moves
+    x = overground.q[:, 0]
+    assert x[-1] - x[0] > 2.0 and np.all(np.diff(x) > 0)
+    assert 0.55 <= s["stance_fraction"]["r"] <= 0.7 and 0.55 <= s["stance_fraction"]["l"] <= 0.7
+
+
+def test_real_overground_stance_is_not_crouched(overground):
+    """The stance knee against the knee the markers imply (hip centre, knee and ankle markers):
+    the issue's first attempt had it 23° too flexed. Measured +2.7° (right) and +3.6° (left)."""
+    s = overground.summary()
+    assert abs(s["stance_knee_vs_markers_deg"]) < 5.0
+    assert all(abs(v) < 6.0 for v in s["stance_knee_vs_markers_side_deg"].values())
+    assert s["stance_knee_vs_markers_rms_deg"] < 7.0
+
+
+def test_real_overground_walk_joint_angles_against_opensim(overground):
+    """Against OpenSim's IK of the same walk on the scaled Rajagopal model (the model MyoLeg's
+    leg comes from; see tests/data/README.md): within 5° RMS after the offset, offsets under 5°."""
+    s = overground.summary()
+    assert s["reference_frames"] == 238
+    for j in ("hip_flexion", "knee", "ankle"):
+        assert s[f"{j}_rmse_deg"] < 5.0 and abs(s[f"{j}_offset_deg"]) < 5.0, j

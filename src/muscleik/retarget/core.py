@@ -485,6 +485,9 @@ class RetargetResult:
             out["residual_force_peak_n"] = float(np.linalg.norm(d.residual_force, axis=1).max())
             out["body_weight_n"] = float(self.model.body_mass * 9.81)
             out["cutoff_hz"] = d.cutoff_hz
+        implied = knee_vs_markers(self.model, p, self.q, self.q_ref)
+        if implied:
+            out.update(implied)
         if self.reference:
             for joint, r in self.reference.items():
                 out[f"{joint}_rmse_deg"] = r["rmse_deg"]
@@ -759,6 +762,48 @@ def compare_reference(model: Model, prep: Prepared, q: np.ndarray, path: str | P
     if not out:
         raise MocapError(f"{path}: reference has none of the columns {', '.join(j + '_r' for j in REFERENCE_JOINTS)}")
     return out
+
+
+def implied_knee_angles(model: Model, prep: Prepared, q_ref: np.ndarray) -> dict:
+    """Knee flexion the markers imply, per side (T,) in degrees: 180° minus the angle at the knee
+    marker between the hip centre (the model's, carried on the clip's pelvis frame) and the ankle
+    marker. Empty for a map without knee and ankle markers on both sides."""
+    mp = prep.mapping
+    if set(mp.knees) != set(SIDES) or set(mp.ankles) != set(SIDES):
+        return {}
+    st = model.evaluate(q_ref, bodies=("pelvis", "femur_r", "femur_l"))
+    out = {}
+    for s in SIDES:
+        h = st.body_mat["pelvis"].T @ (st.body_pos[f"femur_{s}"] - st.body_pos["pelvis"])
+        hip = prep.pelvis_pos + np.einsum("tij,j->ti", prep.pelvis_mat, h)
+        knee, ankle = prep.points[mp.knees[s]], prep.points[mp.ankles[s]]
+        u, v = hip - knee, ankle - knee
+        c = np.sum(u * v, axis=1) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+        out[s] = 180.0 - np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    return out
+
+
+def knee_vs_markers(model: Model, prep: Prepared, q: np.ndarray, q_ref: np.ndarray) -> dict:
+    """The tracked knee against the knee the markers imply (`implied_knee_angles`) in the frames
+    of stance (a crouched stance shows as a large positive mean): summary keys
+    `stance_knee_vs_markers_deg` (mean of ours − markers', both sides' stance frames),
+    `stance_knee_vs_markers_rms_deg`, and per side. Empty without knee and ankle markers."""
+    implied = implied_knee_angles(model, prep, q_ref)
+    if not implied:
+        return {}
+    d, per = [], {}
+    for s in SIDES:
+        col = model.nq_root + model.index[f"knee_angle_{s}"] - model.n_root
+        c = prep.contact[s]
+        if c.any():
+            x = np.degrees(q[c, col]) - implied[s][c]
+            d.append(x)
+            per[s] = float(x.mean())
+    if not d:
+        return {}
+    dd = np.concatenate(d)
+    return {"stance_knee_vs_markers_deg": float(dd.mean()), "stance_knee_vs_markers_rms_deg": float(np.sqrt(np.mean(dd**2))),
+            "stance_knee_vs_markers_side_deg": per}
 
 
 # =========================================================================== outputs

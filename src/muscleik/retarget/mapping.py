@@ -287,7 +287,7 @@ def default_mapping_for(clip: Clip) -> str:
     the first marker map that fits, Plug-in Gait when none does, so its error names the gaps)."""
     if clip.kind == "skeleton":
         return "bvh_common"
-    for name in ("plug_in_gait", "opensim_gait2392"):
+    for name in ("plug_in_gait", "opensim_gait2392", "opensim_rajagopal"):
         if all(n in clip.points for n in load_mapping(name).required()):
             return name
     return "plug_in_gait"
