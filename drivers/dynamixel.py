@@ -14,6 +14,7 @@ current A (2.69 mA/count), temperature °C, voltage V.
 from __future__ import annotations
 
 import os
+import select
 import signal
 import threading
 import time
@@ -60,13 +61,34 @@ def ticks_to_rad(ticks: int | np.ndarray, model: Model = _DEFAULT_MODEL) -> np.n
     return model.to_rad(np.asarray(ticks, dtype=float))
 
 
+# Longest single wait in the kernel for reply bytes (s); the SDK re-checks its own timeout after.
+_MAX_READ_WAIT_S = 0.005
+
+
 class _Port(PortHandler):
     """PortHandler whose reply timeout is `timeout_ms` + transfer time instead of the SDK's
-    2 * LATENCY_TIMER + 2 ms (34 ms) floor, when a timeout is given."""
+    2 * LATENCY_TIMER + 2 ms (34 ms) floor, when a timeout is given.
+
+    Reads wait in the kernel: the SDK polls its (non-blocking) port in a loop until the status
+    packet is complete or its timeout passes, which keeps a core busy for the whole round trip
+    (on a 2-core host that is the core the servos' replies, or the posture solver, need). When
+    no byte is waiting, `readPort` sleeps in select() until one arrives or the packet's
+    remaining time is up, then returns what is there; the SDK's loop and timeout logic are
+    unchanged."""
 
     def __init__(self, port_name: str, timeout_ms: float | None):
         super().__init__(port_name)
         self.timeout_ms = timeout_ms
+
+    def readPort(self, length):  # noqa: N802 (SDK name)
+        data = self.ser.read(length)
+        if data:
+            return data
+        remaining_ms = self.packet_timeout - self.getTimeSinceStart()
+        if remaining_ms > 0:
+            select.select([self.ser.fileno()], [], [], min(remaining_ms * 1e-3, _MAX_READ_WAIT_S))
+            data = self.ser.read(length)
+        return data
 
     def setPacketTimeout(self, packet_length):  # noqa: N802 (SDK name)
         if self.timeout_ms is None:
@@ -78,6 +100,17 @@ class _Port(PortHandler):
 def _signed(value: int, size: int) -> int:
     bits = 8 * size
     return value - (1 << bits) if value & (1 << (bits - 1)) else value
+
+
+def _state_dtype(models: Sequence[Model]) -> np.dtype:
+    """One servo's block of the state read (STATE_FIELDS packed, little-endian) as a numpy
+    record; the bus has one layout for all its servos (checked at open)."""
+    layouts = {tuple((m[n].size, m[n].signed) for n in STATE_FIELDS) for m in models}
+    if len(layouts) > 1:
+        raise BusError(f"the state fields differ in size or sign between the models on the bus "
+                       f"({', '.join(sorted({m.name for m in models}))}); put one layout on a bus")
+    layout = layouts.pop() if layouts else tuple((_DEFAULT_MODEL[n].size, _DEFAULT_MODEL[n].signed) for n in STATE_FIELDS)
+    return np.dtype([(n, f"<{'i' if signed else 'u'}{size}") for n, (size, signed) in zip(STATE_FIELDS, layout)])
 
 
 def _le(value: int, size: int) -> list[int]:
@@ -229,6 +262,10 @@ class DynamixelBus(Bus):
         for aid in self.ids:
             self._gsr.addParam(aid)
         self._fast = self.fast_sync_read and all(m.fast_sync_read for m in self.models.values())
+        self._state_dtype = _state_dtype([self.models[i] for i in self.ids])
+        # goals of servos in (single-turn) position mode are clipped to the encoder range
+        self._position_mode = np.array([self.actuators[i].options.get("operating_mode", "position") == "position"
+                                        for i in self.ids])
 
     def close(self) -> None:
         """Torque off what still answers, then release the port. Never raises for a dead servo."""
@@ -407,12 +444,12 @@ class DynamixelBus(Bus):
         port = self._require_open()
         rad = self.clamp(positions)
         ticks = np.rint(rad / self._units["present_position"] + self._center).astype(np.int64)
-        for k, (aid, t) in enumerate(zip(self.ids, ticks)):
-            if self.actuators[aid].options.get("operating_mode", "position") == "position":
-                t = min(max(int(t), 0), int(self._max_tick[k]))
-            data = _le(int(t), self._goal_size)
-            if not self._gsw.changeParam(aid, data):
-                self._gsw.addParam(aid, data)
+        ticks = np.where(self._position_mode, np.clip(ticks, 0, self._max_tick), ticks)
+        size, gsw = self._goal_size, self._gsw
+        for aid, t in zip(self.ids, ticks.tolist()):
+            data = _le(t, size)
+            if not gsw.changeParam(aid, data):
+                gsw.addParam(aid, data)
         result = self._gsw.txPacket()
         if result != COMM_SUCCESS:
             raise BusError(f"sync write of goal positions: {self._ph.getTxRxResult(result)}")
@@ -439,18 +476,12 @@ class DynamixelBus(Bus):
         if result != COMM_SUCCESS:
             port.is_using = False
             self._diagnose(result)
-        n = len(self.ids)
-        vals = {name: np.empty(n) for name in STATE_FIELDS}
-        for k, aid in enumerate(self.ids):
-            data = bytes(self._gsr.data_dict[aid])
+        blocks = [self._gsr.data_dict[aid] for aid in self.ids]
+        for aid, data in zip(self.ids, blocks):
             if len(data) != self._state_size:
                 raise CrcError(f"sync read returned {len(data)} bytes instead of {self._state_size}", aid)
-            off = 0
-            m = self.models[aid]
-            for name in STATE_FIELDS:
-                f = m[name]
-                vals[name][k] = int.from_bytes(data[off : off + f.size], "little", signed=f.signed)
-                off += f.size
+        rec = np.frombuffer(b"".join(map(bytes, blocks)), dtype=self._state_dtype)
+        vals = {name: rec[name].astype(float) for name in STATE_FIELDS}
         u = self._units
         state = ActuatorState(
             ids=self.ids,

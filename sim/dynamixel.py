@@ -22,6 +22,7 @@ import os
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -49,6 +50,15 @@ class _ActiveFault:
     applied: bool = False
 
 
+_PUBLISHED = ("present_position", "present_velocity", "present_current", "velocity_trajectory",
+              "position_trajectory", "moving", "realtime_tick")  # the fields the motion model writes
+_UNSIGNED = {1: struct.Struct("<B"), 2: struct.Struct("<H"), 4: struct.Struct("<I")}
+
+
+def _packer(f) -> tuple[int, int, int]:
+    return f.address, f.size, (1 << (8 * f.size)) - 1
+
+
 class Servo:
     """One emulated servo: a control table plus a motion model, times in seconds."""
 
@@ -64,6 +74,28 @@ class Servo:
         self._ind_data = a["indirect_data_1"]
         self._read_only = model.read_only
         self._modes = frozenset(model.operating_modes.values())
+        # (address, size, signed) by field name: get/set run a few hundred times per bus cycle
+        self._layout = {n: (f.address, f.size, f.signed) for n, f in model.fields.items()}
+        n_ind = model.indirect_count
+        self._ind_area = (self._ind_addr, self._ind_addr + self._ind_size * n_ind)  # the indirect addresses
+        # Addresses a write must not take the fast path for (see `write`): read-only, EEPROM,
+        # the indirect areas, and the fields `_validate` or the torque logic look at.
+        special = set(self._read_only) | set(range(model.eeprom_end)) | set(range(*self._ind_area))
+        special |= set(range(self._ind_data, self._ind_data + n_ind))
+        for name in ("torque_enable", "status_return_level", "operating_mode", "min_position_limit",
+                     "max_position_limit", "hardware_error_status", "id"):
+            f = model[name]
+            special |= set(range(f.address, f.address + f.size))
+        self._special = frozenset(special)
+        self._goal = (model["goal_position"].address, model["goal_position"].address + model["goal_position"].size)
+        self._ind_map: tuple[bytes, tuple[int, ...]] | None = None  # (indirect-address bytes, resolved data addresses)
+        # What `_publish` writes, in its order, as (address, size, mask)
+        self._published = tuple(_packer(model[n]) for n in _PUBLISHED)
+        self._tick_rad = model["present_position"].unit  # rad per position count
+        self._vel_scale = model["present_position"].unit / model["present_velocity"].unit  # ticks/s -> counts
+        self._pv_unit = model["profile_velocity"].unit / self._tick_rad  # counts -> ticks/s
+        self._pa_unit = model["profile_acceleration"].unit / self._tick_rad  # counts -> ticks/s^2
+        self._position_mode = model.operating_modes["position"]
         self._at_rest = False
         self.table = bytearray(model.table_size)
         self._reset_fields(keep_id=False)
@@ -102,42 +134,73 @@ class Servo:
     def _raw_write(self, address: int, size: int, value: int) -> None:
         self.table[address : address + size] = (value & ((1 << (8 * size)) - 1)).to_bytes(size, "little")
 
+    def _lookup(self, name: str) -> tuple[int, int, bool]:
+        try:
+            return self._layout[name]
+        except KeyError:
+            self.model[name]  # raises the model's own "has no control table field" error
+            raise
+
     def get(self, name: str) -> int:
-        f = self.model[name]
-        return int.from_bytes(self.table[f.address : f.address + f.size], "little", signed=f.signed)
+        a, n, signed = self._lookup(name)
+        return int.from_bytes(self.table[a : a + n], "little", signed=signed)
 
     def set(self, name: str, value: int) -> None:
-        f = self.model[name]
-        self._raw_write(f.address, f.size, int(value))
+        a, n, _ = self._lookup(name)
+        self._raw_write(a, n, int(value))
         self._at_rest = False
 
     def set_quiet(self, name: str, value: int) -> None:
         """Write a field that does not disturb the motion model (e.g. the realtime tick)."""
-        f = self.model[name]
-        self._raw_write(f.address, f.size, int(value))
+        a, n, _ = self._lookup(name)
+        self._raw_write(a, n, int(value))
+
+    def _indirect_map(self) -> tuple[int, ...]:
+        """The data address each indirect data slot reads and writes (its own address when its
+        indirect address points nowhere valid). Kept with the indirect-address bytes it was
+        built from and rebuilt when they differ, whatever changed them."""
+        lo, hi = self._ind_area
+        key = bytes(self.table[lo:hi])
+        if self._ind_map is None or self._ind_map[0] != key:
+            d0, n, size = self._ind_data, self.model.indirect_count, self._ind_size
+            out = []
+            for k in range(n):
+                target = int.from_bytes(key[size * k : size * (k + 1)], "little")
+                valid = self.model.eeprom_end <= target < self.model.table_size and not (d0 <= target < d0 + n)
+                out.append(target if valid else d0 + k)
+            self._ind_map = (key, tuple(out))
+        return self._ind_map[1]
 
     def _resolve(self, address: int) -> int:
         """Indirect data addresses read/write the address their indirect address points at."""
-        d0, n = self._ind_data, self.model.indirect_count
-        if d0 <= address < d0 + n:
-            k = address - d0
-            at = self._ind_addr + self._ind_size * k
-            target = int.from_bytes(self.table[at : at + self._ind_size], "little")
-            if self.model.eeprom_end <= target < self.model.table_size and not (d0 <= target < d0 + n):
-                return target
+        d0 = self._ind_data
+        if d0 <= address < d0 + self.model.indirect_count:
+            return self._indirect_map()[address - d0]
         return address
 
     def read(self, address: int, length: int) -> tuple[int, bytes]:
         """(error, data) for a READ of `length` bytes at `address`."""
         if length < 1 or address + length > self.model.table_size:
             return P.ERR_ACCESS, b""
-        return 0, bytes(self.table[self._resolve(a)] for a in range(address, address + length))
+        d0, d1 = self._ind_data, self._ind_data + self.model.indirect_count
+        if address + length <= d0 or address >= d1:  # no indirect data: a plain slice
+            return 0, bytes(self.table[address : address + length])
+        m, t = self._indirect_map(), self.table
+        return 0, bytes(t[m[a - d0]] if d0 <= a < d1 else t[a] for a in range(address, address + length))
 
     def write(self, address: int, data: bytes) -> int:
         """Apply a WRITE; returns the status error number (0 = accepted). All or nothing."""
         n = len(data)
         if n < 1 or address + n > self.model.table_size:
             return P.ERR_ACCESS
+        if self._special.isdisjoint(range(address, address + n)):
+            # Plain RAM (goal position, profile, gains...): nothing to resolve or validate; the
+            # sync write of every bus cycle takes this path.
+            self.table[address : address + n] = data
+            self._at_rest = False
+            if address < self._goal[1] and self._goal[0] < address + n:
+                self._clamp_goal()
+            return 0
         targets = [self._resolve(a) for a in range(address, address + n)]
         for a in targets:
             if a in self._read_only:
@@ -174,7 +237,7 @@ class Servo:
         return 0
 
     def _clamp_goal(self) -> None:
-        if self.get("operating_mode") == self.model.operating_modes["position"]:
+        if self.get("operating_mode") == self._position_mode:
             g = self.get("goal_position")
             self.set("goal_position", min(max(g, self.get("min_position_limit")), self.get("max_position_limit")))
 
@@ -195,10 +258,9 @@ class Servo:
             return
         goal = float(self.get("goal_position"))
         pv = self.get("profile_velocity") or self.get("velocity_limit") or 1023
-        tick = self.model["present_position"].unit  # rad per position count
-        vmax = pv * self.model["profile_velocity"].unit / tick  # ticks/s
+        vmax = pv * self._pv_unit  # ticks/s
         pa = self.get("profile_acceleration")
-        amax = pa * self.model["profile_acceleration"].unit / tick if pa else math.inf  # ticks/s^2
+        amax = pa * self._pa_unit if pa else math.inf  # ticks/s^2
         v0 = self.vel
         # integrate in small steps so that long gaps between packets stay accurate
         steps = max(1, min(200, int(dt / 0.002) + 1))
@@ -223,19 +285,18 @@ class Servo:
         self._at_rest = self.vel == 0.0 and v0 == 0.0 and self.pos == goal
 
     def _publish(self) -> None:
-        vel_counts = self.vel * self.model["present_position"].unit / self.model["present_velocity"].unit
+        vel_counts = int(round(self.vel * self._vel_scale))
         # current: inertia + viscous + a small constant load, in 2.69 mA counts (consistent
         # in sign with acceleration and velocity; magnitudes are plausible, not identified)
         current = 0.002 * self.acc + 0.05 * self.vel + (10.0 + self._extra_load) * (1 if self.table[self._torque] else 0)
         limit = self.get("current_limit")
         current = max(-limit, min(limit, current))
-        self.set("present_position", int(round(self.pos)))
-        self.set("present_velocity", int(round(vel_counts)))
-        self.set("present_current", int(round(current)))
-        self.set("velocity_trajectory", int(round(vel_counts)))
-        self.set("position_trajectory", self.get("goal_position"))
-        self.set("moving", int(abs(self.vel) > 1e-6))
-        self.set("realtime_tick", int(self.t * 1000) % 32768)
+        values = (int(round(self.pos)), vel_counts, int(round(current)), vel_counts, self.get("goal_position"),
+                  int(abs(self.vel) > 1e-6), int(self.t * 1000) % 32768)  # in _PUBLISHED's order
+        t = self.table
+        for (address, size, mask), v in zip(self._published, values):
+            _UNSIGNED[size].pack_into(t, address, v & mask)
+        self._at_rest = False
 
     # ---------------------------------------------------------------- events
     def raise_hardware_error(self, bits: int) -> None:

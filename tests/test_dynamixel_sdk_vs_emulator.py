@@ -225,3 +225,56 @@ def test_current_follows_acceleration_sign():
     s.update(0.1)
     assert s.get("present_current") < accelerating
     assert not math.isnan(s.pos)
+
+
+def test_indirect_data_follows_every_change_of_the_indirect_addresses():
+    # The emulator keeps the resolved indirect map between packets: it must follow the address
+    # bytes however they change (a WRITE, a direct table change, a reboot keeps them, a factory
+    # reset restores the defaults). Oracle: the fields read at their own addresses.
+    m = MODELS_BY_NAME["XM430-W350"]
+    s = Servo(1, m, now=0.0, position_ticks=1234)
+    ia, d0 = m["indirect_address_1"].address, m["indirect_data_1"].address
+    pos, temp = m["present_position"], m["present_temperature"]
+
+    def point(fields):
+        data = b"".join((f.address + k).to_bytes(2, "little") for f in fields for k in range(f.size))
+        assert s.write(ia, data) == 0
+
+    point([pos])
+    assert s.read(d0, 4) == (0, s.read(pos.address, 4)[1])
+    assert int.from_bytes(s.read(d0, 4)[1], "little") == 1234
+    point([temp])  # remapped through the protocol
+    assert s.read(d0, 1) == (0, s.read(temp.address, 1)[1])
+    s.set("indirect_address_1", pos.address + 1)  # a direct table change, not a WRITE
+    assert s.read(d0, 1)[1] == s.read(pos.address + 1, 1)[1]
+    s.set("indirect_address_1", d0 + 3)  # pointing into the indirect data itself: reads the slot
+    assert s.read(d0, 1)[1] == bytes([s.table[d0]])
+    point([pos])
+    s.factory_reset(0x02)
+    assert s.read(d0, 2)[1] == bytes(s.table[d0 : d0 + 2])  # default: each slot its own address
+
+
+def test_plain_ram_write_takes_the_same_effect_as_the_checked_path():
+    # Goal writes skip the staging and validation of a general WRITE; their effect (value,
+    # clamping to the position limits, error code) must be the same, and a write that touches a
+    # checked field next to a plain one still goes through the checks.
+    m = MODELS_BY_NAME["XM430-W350"]
+    a, b = Servo(1, m, now=0.0), Servo(1, m, now=0.0)
+    for s in (a, b):
+        assert s.write(m["max_position_limit"].address, (3000).to_bytes(4, "little")) == 0
+        s.set("torque_enable", 1)
+    goal = m["goal_position"].address
+    assert a.write(goal, (4000).to_bytes(4, "little")) == 0
+    b.set("goal_position", 4000)
+    b._clamp_goal()
+    assert a.get("goal_position") == b.get("goal_position") == 3000
+    assert a.write(goal, (-5).to_bytes(4, "little", signed=True)) == 0 and a.get("goal_position") == 0
+    # torque enable = 2 (checked) and the LED (plain) next to it in one write: refused as a whole
+    torque, led = m["torque_enable"].address, m["led"].address
+    assert led == torque + 1
+    before = bytes(a.table)
+    assert a.write(torque, bytes([2, 1])) == P.ERR_DATA_RANGE
+    assert bytes(a.table) == before
+    assert a.write(led, bytes([1])) == 0 and a.get("led") == 1
+    # EEPROM with torque on is refused whatever the path
+    assert a.write(m["max_position_limit"].address, (2000).to_bytes(4, "little")) == P.ERR_ACCESS
