@@ -1,13 +1,19 @@
 """Control-loop tick time on 12 emulated Dynamixel servos (the shipped `dynamixel_leg` rig).
 
 Each run drives the emulated bus (its own process on a pseudo-terminal, the real dynamixel-sdk
-on this side) through the whole tick: input, IK step, rig mapping, safety, sync write, sync read,
-CSV recording. The IK is `muscleik.ik.make_loop_solver` when importable; otherwise a fixed
-posture stands in and the result says so (`solver`), so the figure is then the loop's own cost.
+on this side). The published run has the muscle IK (`muscleik.ik.make_loop_solver`) in its own
+process (`muscleik.solver_process.SolverProcess`), so a tick is: input, post the targets to the
+solver and pick up its newest postures, interpolation, rig mapping, safety, sync write, sync
+read, CSV recording — the IK step is not in it. Beside the tick: the solver's achieved rate and
+step time, and the command latency (targets posted → command sent). A shorter run with the IK
+stepped inside the tick, in the same bench, is the baseline (`in_tick`). The tick asks for a
+real-time slot (`scheduling` says whether it got one). When the IK is not importable a fixed
+posture stands in and the result says so (`solver`).
 """
 
 from __future__ import annotations
 
+import functools
 import tempfile
 from pathlib import Path
 
@@ -16,7 +22,12 @@ from muscleik.inputs import open_input
 from muscleik.loop import ControlLoop, LoopOptions
 from muscleik.rig import load_rig
 from muscleik.sim import start_twin
+from muscleik.solver_process import SolverProcess
 from muscleik.targets import SolveResult, Targets
+
+IN_TICK_S = 8.0  # length of the same-run baseline with the IK inside the tick
+TICK_CONTAINS = ("input read, targets posted to the solver process and its newest postures read (no IK step), "
+                 "interpolation, rig mapping, safety filter, sync write, sync read of 12 servos, CSV row")
 
 
 class _FixedPosture:
@@ -32,30 +43,48 @@ class _FixedPosture:
         return self.reset()
 
 
-def _solver(rate_hz: float, names):
+def _solver(rate_hz: float, names, in_process: bool):
     try:
         from muscleik.ik import make_loop_solver
     except ImportError:
-        return _FixedPosture(names), "fixed posture (muscleik.ik not available)"
-    return make_loop_solver(criterion="muscle", rate_hz=rate_hz), "muscleik.ik make_loop_solver(muscle)"
+        solver, name = _FixedPosture(names), "fixed posture (muscleik.ik not available)"
+        return (solver if in_process else SolverProcess(functools.partial(_FixedPosture, tuple(names)))), name
+    if in_process:
+        return make_loop_solver(criterion="muscle", rate_hz=rate_hz), "muscleik.ik make_loop_solver(muscle), in the tick"
+    factory = functools.partial(make_loop_solver, criterion="muscle", rate_hz=rate_hz)
+    return SolverProcess(factory), "muscleik.ik make_loop_solver(muscle), own process"
 
 
-def _bench(rate_hz: float, duration_s: float) -> dict:
+def _run(rate_hz: float, duration_s: float, in_process: bool) -> tuple[dict, str, int]:
     rig = load_rig("dynamixel_leg", calibration=False)
     specs = rig.actuator_specs()
-    solver, solver_name = _solver(rate_hz, rig.human_joints)
+    solver, solver_name = _solver(rate_hz, rig.human_joints, in_process)
     with tempfile.TemporaryDirectory() as tmp, start_twin("dynamixel", specs, []) as twin:
         bus = create_bus("dynamixel", specs, **{**rig.bus.params, **twin.bus_params})
         opts = LoopOptions(rate_hz=rate_hz, duration_s=duration_s, record=Path(tmp) / "bench.csv",
-                           startup_speed=1.0, handle_signals=False)
+                           startup_speed=1.0, handle_signals=False, realtime=True)
         stats = ControlLoop(rig, bus, solver, open_input("trajectory:squat"), opts).run()
-    t = stats["tick_ms"]
+    return stats, solver_name, len(specs)
+
+
+def _bench(rate_hz: float, duration_s: float) -> dict:
+    stats, solver_name, servos = _run(rate_hz, duration_s, in_process=False)
+    base, _, _ = _run(rate_hz, IN_TICK_S, in_process=True)
+    t, sol = stats["tick_ms"], stats["solver"]
     return {
         "median": t["median"], "p99": t["p99"], "max": t["max"], "n": stats["ticks"],
         "rate_hz": stats["rate_hz"], "target_rate_hz": rate_hz, "overruns": stats["overruns"],
+        "tick_contains": TICK_CONTAINS, "scheduling": stats.get("scheduling"),
         "ik_ms_median": stats["ik_ms"]["median"], "ik_ms_p99": stats["ik_ms"]["p99"],
-        "solver": solver_name, "servos": len(specs), "bus": "dynamixel (emulated servos on a pty)",
-        "duration_s": duration_s, "unit": "ms",
+        "solver_rate_hz": sol.get("rate_hz"), "solver_step_ms": sol.get("step_ms"),
+        "command_latency_ms": sol.get("latency_ms"), "solver_stalls": sol.get("stalls"),
+        "solver": solver_name, "servos": servos,
+        "bus": "dynamixel (emulated servos on a pty)", "duration_s": duration_s, "unit": "ms",
+        "in_tick": {"median": base["tick_ms"]["median"], "p99": base["tick_ms"]["p99"], "rate_hz": base["rate_hz"],
+                    "overruns": base["overruns"], "ik_ms_median": base["ik_ms"]["median"],
+                    "command_latency_ms": base["solver"]["latency_ms"], "duration_s": IN_TICK_S,
+                    "faults": base["faults"]},
+        "p99_ratio_to_in_tick": t["p99"] / base["tick_ms"]["p99"] if base["tick_ms"]["p99"] > 0 else None,
         # a fault (e.g. a reply timeout on an overloaded machine) ends the run early; say so
         "faults": stats["faults"], "stop_reason": stats["stop_reason"],
     }

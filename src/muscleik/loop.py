@@ -3,7 +3,16 @@
 One tick (default 200 Hz): read the newest targets from the input, step the posture solver
 (warm start), map the posture to rig joints, pass it through the `SafetyFilter` (NaN guard,
 limits, rate limit, watchdog, e-stop), write the goal positions in one bus transaction, read the
-measured state back, append a row to the recording.
+measured state back, append a row to the recording. With a `SolverProcess` as the solver the
+step runs in its own process: the tick posts the targets and takes the newest postures,
+interpolated (see `muscleik.solver_process`); a stalled solver makes the filter hold (fault
+``solver-stall``), a dead one hold, park and end the run (``solver-died``, stop reason
+"solver died"). The statistics' ``solver`` entry gives its mode, achieved rate, step time and
+the command latency (targets → command, ms).
+
+While ticking, the objects made during set-up are frozen out of Python's cyclic collector (a
+full collection over the model's objects stalled a tick by up to ≈ 13 ms), and with
+`LoopOptions.realtime` the ticking thread asks for SCHED_FIFO (``scheduling`` in the statistics).
 
 Start-up: refuse when torque is already on (unless `allow_torque_on`) or a joint is outside its
 limits; set every goal to the present position before enabling torque; ramp slowly to the
@@ -20,7 +29,9 @@ faults' `at` times from there) all use it; a fault before the first tick has `ti
 
 from __future__ import annotations
 
+import gc
 import math
+import os
 import signal
 import threading
 import time
@@ -34,8 +45,9 @@ from muscleik.drivers import Bus, BusError
 from muscleik.inputs import TargetSource
 from muscleik.rig import RigConfig
 from muscleik.safety import SafetyFilter, SafetyLimits
+from muscleik.solver_process import FeedOutput, SolverProcess
 from muscleik.strict_json import dumps
-from muscleik.targets import PostureSolver, Targets
+from muscleik.targets import PostureSolver, SolveResult, Targets
 
 
 class StartupError(Exception):
@@ -69,6 +81,9 @@ class LoopOptions:
     # after each tick: (IK posture or None, measured posture, targets or None), rad in rig
     # joint order; an exception turns it off for the rest of the run (a view must not stop a rig)
     on_tick: Callable[[np.ndarray | None, np.ndarray, Targets | None], None] | None = None
+    # Ask the OS for a real-time (SCHED_FIFO) slot for the ticking thread while it runs, where
+    # it is allowed (root or CAP_SYS_NICE); the result is in the statistics ("scheduling").
+    realtime: bool = False
 
 
 class Recorder:
@@ -107,14 +122,86 @@ def _percentiles(values: list[float]) -> dict[str, float]:
     return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
+class _InlineFeed:
+    """The posture solver stepped inside the tick, one step per tick with fresh targets."""
+
+    def __init__(self, solver: PostureSolver, rig: RigConfig):
+        self.solver = solver
+        self.rig = rig
+        self.ik_ms: list[float] = []
+        self.ik_status: dict[str, int] = {}
+        self.solver_errors = 0
+        self.latency_ms: list[float] = []
+
+    def reset(self) -> SolveResult:
+        res = self.solver.reset()
+        self.joint_names = tuple(getattr(self.solver, "joint_names", ()) or res.joints)
+        return res
+
+    def desired(self, targets: Targets | None, now: float) -> FeedOutput:
+        if targets is None:
+            return FeedOutput(None)
+        s0 = time.monotonic()
+        try:
+            res = self.solver.step(targets)
+            q = self.rig.joint_vector(res.joints, default=np.full(len(self.rig.joints), math.nan))
+            if res.status != "ok":  # e.g. "pelvis unreachable": the posture is still usable
+                self.ik_status[res.status] = self.ik_status.get(res.status, 0) + 1
+        except Exception:  # a failing solver step is a rejected posture: hold, then park
+            self.solver_errors += 1
+            q = None
+        done = time.monotonic()
+        self.ik_ms.append((done - s0) * 1e3)
+        self.latency_ms.append((done - now) * 1e3)
+        return FeedOutput(q, latency_s=done - now)
+
+    def close(self) -> dict[str, Any]:
+        return {}
+
+    def figures(self, child: dict[str, Any]) -> dict[str, Any]:
+        steps = len(self.ik_ms)
+        return {"mode": "in tick", "postures": steps, "step_ms": _percentiles(self.ik_ms),
+                "latency_ms": _percentiles(self.latency_ms)}
+
+
+def _to_realtime() -> tuple[str, Callable[[], None]]:
+    """SCHED_FIFO for the calling thread where allowed; returns (scheduling, undo). Below the
+    emulated buses' priority (they must answer the tick), above every ordinary process."""
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(TICK_PRIORITY))
+    except (AttributeError, OSError):
+        return "default", lambda: None
+
+    def undo() -> None:
+        try:
+            os.sched_setscheduler(0, before[0], before[1])
+        except OSError:
+            pass
+    return "realtime", undo
+
+
+PARKED_TOL_RAD = 1e-3  # a dead solver's run ends when every joint is this close to parking
+TICK_PRIORITY = 5  # SCHED_FIFO priority of the tick (1..99); the bus emulators ask for 10
+
+
 class ControlLoop:
-    """Runs one session on an unopened `bus` (the loop opens and closes it)."""
+    """Runs one session on an unopened `bus` (the loop opens and closes it).
+
+    `solver` is a `PostureSolver` stepped inside the tick, or a `SolverProcess` (the solver in
+    its own process, the tick interpolating its postures; see `muscleik.solver_process`).
+    """
 
     def __init__(self, rig: RigConfig, bus: Bus, solver: PostureSolver, source: TargetSource,
                  options: LoopOptions | None = None):
         self.rig = rig
         self.bus = bus
         self.solver = solver
+        if isinstance(solver, SolverProcess):
+            solver.configure(rig.human_joints, rig.lower, rig.upper)
+            self.feed = solver
+        else:
+            self.feed = _InlineFeed(solver, rig)
         self.source = source
         self.options = options or LoopOptions()
         self.rate_hz = float(self.options.rate_hz or rig.rate_hz)
@@ -162,7 +249,6 @@ class ControlLoop:
         opts = self.options
         installed: dict[int, Any] = {}
         tick_ms: list[float] = []
-        ik_ms: list[float] = []
         stats: dict[str, Any] = {"ticks": 0, "overruns": 0, "modes": {}, "rejected_postures": 0,
                                  "solver_errors": 0, "input_errors": 0, "ik_status": {}, "max_tracking_error_rad": 0.0}
         recorder: Recorder | None = None
@@ -170,8 +256,11 @@ class ControlLoop:
         torque_off = False
         unreachable: list[int] = []
         elapsed = 0.0
+        child: dict[str, Any] = {}
         try:
-            start = self.solver.reset()  # before torque on: loading the model may take a while
+            start = self.feed.reset()  # before torque on: loading the model may take a while
+            solved = set(getattr(self.feed, "joint_names", ()) or start.joints)
+            self._not_solved = np.array([h not in solved for h in self.rig.human_joints])
             self.bus.open()
             opened = True
             # installed after open() so that they sit above any handler the driver installs
@@ -182,7 +271,7 @@ class ControlLoop:
             present = self._startup()
             if opts.record:
                 recorder = Recorder(Path(opts.record), self._columns(), opts.flush_every)
-            elapsed = self._ticks(start, present, stats, tick_ms, ik_ms, recorder)
+            elapsed = self._ticks(start, present, stats, tick_ms, recorder)
         except StartupError as e:
             if self._stop_reason is None:  # else a stop request ended the start-up: not a fault
                 self._stop_reason = "startup refused"
@@ -211,6 +300,10 @@ class ControlLoop:
             if recorder:
                 recorder.close()
             try:
+                child = self.feed.close()
+            except Exception as e:
+                self._fault("solver", f"stopping the solver: {e}", None)
+            try:
                 self.source.close()
             except Exception:
                 pass
@@ -222,7 +315,19 @@ class ControlLoop:
             except Exception:
                 pass
         ticks = stats["ticks"]
+        solver_figures = self.feed.figures(child)
+        if isinstance(self.feed, _InlineFeed):
+            ik_ms = self.feed.ik_ms
+            stats["solver_errors"] += self.feed.solver_errors
+            statuses = self.feed.ik_status
+        else:
+            ik_ms = self.feed.step_ms
+            stats["solver_errors"] += int(child.get("solver_errors", 0))
+            statuses = child.get("ik_status", {})
+        for k, v in statuses.items():
+            stats["ik_status"][k] = stats["ik_status"].get(k, 0) + v
         stats.update({
+            "solver": solver_figures,
             "rate_hz": ticks / elapsed if elapsed > 0 else 0.0,
             "target_rate_hz": self.rate_hz,
             "tick_ms": _percentiles(tick_ms),
@@ -273,7 +378,20 @@ class ControlLoop:
             stats["input_errors"] += 1
             return None
 
-    def _ticks(self, start, present, stats, tick_ms, ik_ms, recorder) -> float:
+    def _ticks(self, start, present, stats, tick_ms, recorder) -> float:
+        scheduling, undo_realtime = _to_realtime() if self.options.realtime else ("default", lambda: None)
+        stats["scheduling"] = scheduling
+        # The set-up's objects (the model, the SDK, numpy) out of the cyclic collector: a full
+        # collection over them took up to ≈ 13 ms in the middle of a tick.
+        gc.collect()
+        gc.freeze()
+        try:
+            return self._tick_loop(start, present, stats, tick_ms, recorder)
+        finally:
+            gc.unfreeze()
+            undo_realtime()
+
+    def _tick_loop(self, start, present, stats, tick_ms, recorder) -> float:
         opts = self.options
         rig = self.rig
         n = len(rig.joints)
@@ -287,7 +405,7 @@ class ControlLoop:
         state_ids: tuple[int, ...] | None = None
         idx = None
         modes = stats["modes"]
-        ik_status = stats["ik_status"]
+        solver_dead_at: float | None = None
         loop_t0 = time.monotonic()
         self.origin = loop_t0
         if opts.on_origin is not None:
@@ -329,19 +447,24 @@ class ControlLoop:
                         stats["rejected_postures"] += 1
                 age = math.inf if last_fresh is None else now - last_fresh
                 targets = last_targets
-                if targets is not None and age <= opts.hold_after_s and not estop:
-                    s0 = time.monotonic()
-                    try:
-                        res = self.solver.step(targets)
-                        desired = rig.joint_vector(res.joints, default=self.safety.last_command)
-                        if res.status != "ok":  # e.g. "pelvis unreachable": the posture is still usable
-                            ik_status[res.status] = ik_status.get(res.status, 0) + 1
-                    except Exception:  # a failing solver step is a rejected posture: hold, then park
-                        stats["solver_errors"] += 1
-                        desired = None
-                    ik_ms.append((time.monotonic() - s0) * 1e3)
+            fresh = not starting and targets is not None and age <= opts.hold_after_s and not estop
+            # the solver steps toward fresh targets only (a solver process is told to idle)
+            fed = self.feed.desired(targets if fresh else None, now)
+            if fed.fault is not None:
+                self._fault(fed.fault[0], fed.fault[1], None)
+            if fed.dead and solver_dead_at is None:
+                solver_dead_at = now
+                stats["solver_died_s"] = round(now - loop_t0, 6)
+            if not starting:
+                desired = fed.desired
+                if desired is not None:  # rig joints the solver does not give keep their command
+                    desired = np.where(self._not_solved, self.safety.last_command, desired)
             # ------------------------------------------------ safety
             out = self.safety.step(desired, age, estop=estop)
+            if solver_dead_at is not None and out.mode == "park" and np.allclose(
+                    out.command, self.safety.limits.parking, atol=PARKED_TOL_RAD, rtol=0):
+                # no posture can come any more: parked, the run ends (torque off in run())
+                self._stop_reason = self._stop_reason or "solver died"
             if out.rejected:
                 stats["rejected_postures"] += 1
             modes[out.mode] = modes.get(out.mode, 0) + 1
