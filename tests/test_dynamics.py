@@ -205,3 +205,171 @@ def test_bad_demand_and_weight(model):
         s.solve(st, demand=np.full(model.n, np.nan))
     with pytest.raises(ValueError, match="residual_weight"):
         s.solve(st, residual_weight=(0.0, 1.0))
+
+
+# ============================================================================ known external loads
+PUSH_RATE = 1000.0  # Hz: the push's fast start needs finer central differences than free flight
+
+
+@pytest.fixture(scope="module")
+def pushed(model):
+    """0.4 s of flight with known joint torques and a known external force pushing the right heel
+    (MuJoCo `xfrc_applied`: the force at a point fixed on the heel bone, the heel's lowest contact
+    point, plus a free torque about the vertical, as a force plate measures them). Returns
+    (postures (T, nq), joint torques (T, joints), point (T, 3), force (T, 3), torque (T, 3)),
+    the loads sampled at the postures' instants."""
+    m = copy.deepcopy(model.m)
+    off = mujoco.mjtDisableBit
+    m.opt.disableflags |= (int(off.mjDSBL_CONTACT) | int(off.mjDSBL_LIMIT) | int(off.mjDSBL_ACTUATION)
+                           | int(off.mjDSBL_SPRING) | int(off.mjDSBL_DAMPER))
+    m.dof_armature[:] = 0.0
+    m.opt.timestep = 2.5e-4
+    m.opt.integrator = int(mujoco.mjtIntegrator.mjINT_RK4)
+    m.eq_solref[:, 0] = 0.001  # stiffer than in free flight: the push loads the couplings
+    d = mujoco.MjData(m)
+    d.qpos[:] = model.full_qpos(model.standing_posture())
+    d.qvel[:3] = [1.0, 0.0, 0.5]
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, M)
+    jd = model._jdof
+    rng = np.random.default_rng(1)
+    amp = rng.uniform(-1, 1, len(jd)) * 3.0 * np.diag(M)[jd]
+    freq, phase = rng.uniform(1, 3, len(jd)), rng.uniform(0, 2 * np.pi, len(jd))
+    # the joints also hold the posture (a stiff PD about standing, part of the known torques):
+    # the push would otherwise spin the light foot without bound
+    kp, kd = np.diag(M)[jd] * (2 * np.pi * 4.0) ** 2, 2 * 0.7 * np.diag(M)[jd] * (2 * np.pi * 4.0)
+    q0j = d.qpos[model._jqpos].copy()
+
+    def torque(t):
+        return (amp * np.sin(2 * np.pi * freq * t + phase) - kp * (d.qpos[model._jqpos] - q0j)
+                - kd * d.qvel[jd])
+    heel = next(c for c in model.contacts if c.name == "heel_lat_r")
+    b = heel.body
+
+    def load(t):  # a plate-like load: mostly vertical, up to 250 N, fore-aft and sideways parts, ramped in
+        ramp = 0.5 * (1.0 - np.cos(np.pi * min(t, 0.1) / 0.1))  # over 0.1 s: no jolt at the start
+        F = ramp * np.array([30.0 * np.sin(2 * np.pi * 2 * t), -15.0 * np.cos(2 * np.pi * 1.5 * t),
+                             200.0 + 50.0 * np.sin(2 * np.pi * 1.0 * t)])
+        return F, ramp * np.array([0.0, 0.0, 2.0 * np.sin(2 * np.pi * 2.5 * t)])
+
+    sub = int(round(1.0 / (PUSH_RATE * m.opt.timestep)))
+    qs, taus, pts, Fs, Ts = [], [], [], [], []
+    last = None
+    for _ in range(int(0.4 * PUSH_RATE)):
+        mujoco.mj_kinematics(m, d)
+        F, Tq = load(d.time)
+        qs.append(np.concatenate([d.qpos[:7], d.qpos[model._jqpos]]))
+        # the torques are held over each step, the PD part set by the state at its start: the
+        # torque at this instant is the mean of the steps before and after it (second order)
+        now = torque(d.time)
+        taus.append(now if last is None else 0.5 * (last + now))
+        pts.append(d.xpos[b] + d.xmat[b].reshape(3, 3) @ heel.local)
+        Fs.append(F)
+        Ts.append(Tq)
+        for _ in range(sub):
+            F, Tq = load(d.time + 0.5 * m.opt.timestep)  # held over the step: its mid-step value
+            mujoco.mj_kinematics(m, d)  # the heel where it is now (mj_step leaves the last step's)
+            p = d.xpos[b] + d.xmat[b].reshape(3, 3) @ heel.local
+            d.qfrc_applied[:] = 0.0
+            last = torque(d.time)
+            d.qfrc_applied[jd] = last
+            d.xfrc_applied[:] = 0.0
+            d.xfrc_applied[b, :3] = F  # MuJoCo applies it at the body's centre of mass
+            d.xfrc_applied[b, 3:] = Tq + np.cross(p - d.xipos[b], F)
+            mujoco.mj_step(m, d)
+    return np.array(qs), np.array(taus), np.array(pts), np.array(Fs), np.array(Ts)
+
+
+def test_known_external_loads_close_the_inverse_dynamics(model, pushed):
+    """Oracle: the motion of the model pushed by a known force at its heel. With that force as a
+    known load the inverse dynamics gives the joint torques back and the root needs nothing but
+    gravity; without it the root residual is the missing push. Tolerances: the central
+    differences' error on this faster motion (0.13 N at 1000 Hz, 0.5 N at 500 Hz: it falls as
+    h²), against a push up to 250 N."""
+    tol = 0.25
+    qs, taus, pts, Fs, Ts = pushed
+    mo, D = dyn.demand(model, qs, PUSH_RATE, cutoff_hz=None)
+    T = len(qs)
+    body = np.full((T, 1), model.m.body("calcn_r").id)
+    ext = dyn.external_generalised(model, mo, body, pts[:, None], Fs[:, None], Ts[:, None])
+    g = np.array([model.evaluate(q, bounds=False).tau_gravity for q in mo.q])
+    inner = slice(2, -2)
+    joint = (D - g - ext)[inner, model.n_root:]
+    assert np.abs(joint - taus[inner]).max() < tol  # N·m, torques up to ~47 N·m
+    res = dyn.root_residual(model, mo, D, ext)[inner]
+    assert np.abs(res[:, :3]).max() < tol  # N
+    assert np.abs(res[:, 3:]).max() < tol  # N·m
+    missing = dyn.root_residual(model, mo, D)[inner]
+    np.testing.assert_allclose(missing[:, :3], Fs[inner], atol=tol)  # the root takes the whole push
+    assert np.abs(Fs[:, 2]).max() > 200.0
+    # the wrong foot gives the right root force (it is the same push) but wrong joint torques
+    wrong = np.full((T, 1), model.m.body("calcn_l").id)
+    ext_l = dyn.external_generalised(model, mo, wrong, pts[:, None], Fs[:, None], Ts[:, None])
+    assert np.abs((D - g - ext_l)[inner, model.n_root:] - taus[inner]).max() > 5.0
+
+
+def test_plates_as_loads_in_the_statics_leave_no_residual(model, pushed):
+    """The same oracle through the retargeting path: the push written as a force plate (force,
+    centre of pressure, free moment), assigned to the foot over it, entering the statics as a known
+    load. The root residuals are ≈ 0 (the same tolerance as above); with the plate's forces
+    halved they are the missing half."""
+    tol = 0.25
+    from types import SimpleNamespace
+
+    from muscleik.retarget.core import dynamic_statics
+    from muscleik.retarget.grf import ForcePlates, Plate
+
+    qs, taus, pts, Fs, Ts = pushed
+    T = len(qs)
+    times = np.arange(T) / PUSH_RATE
+    plates = ForcePlates("oracle", times, (Plate("plate1", Fs, pts, Ts),))
+    # stance as the plates give it (`grf.stance_from_plates`): the right foot while the plate is loaded
+    stance = {"r": Fs[:, 2] > 20.0, "l": np.zeros(T, bool)}
+    prep = SimpleNamespace(clip=SimpleNamespace(rate=PUSH_RATE, source="oracle"), contact=stance,
+                           plates=plates)
+    kw = dict(cutoff_hz=None, grf_loads=True, grf_threshold=20.0)
+    d = dynamic_statics(model, prep, qs, subject_mass=model.body_mass, **kw)
+    inner = slice(2, -2)
+    on = Fs[:, 2] > 20.0  # the plate loads the foot where its vertical force exceeds the threshold
+    on[:2] = on[-2:] = False  # one-sided differences at the two ends
+    assert on.sum() > 300 and (~on[2:-2]).sum() > 3
+    assert d.grf_loads and d.grf_scale == pytest.approx(1.0)
+    # the PD torques are not all within the muscles' reach: reserves take the rest, and frames
+    # left unsolved have no residual (NaN); almost every frame solves
+    solved = np.isfinite(d.residual_force).all(axis=1)
+    assert np.array_equal(solved, d.feasible) and solved.mean() > 0.95
+    assert d.first_failed.sum() > 50 and np.any(d.reserve != 0)
+    on &= solved
+    assert np.abs(d.residual_force[on]).max() < tol  # N, against a push up to 250 N
+    assert np.abs(d.residual_moment[on]).max() < tol  # N·m
+    # below the threshold the plate is taken as unloaded: the root takes the (small) push
+    low = (Fs[:, 2] <= 20.0) & solved
+    low[:2] = False
+    assert low.sum() > 3
+    np.testing.assert_allclose(d.residual_force[low], Fs[low], atol=tol)
+    np.testing.assert_allclose(d.contact_force[on, 0], Fs[on])  # reported as the right foot's ground force
+    half = dynamic_statics(model, prep, qs, subject_mass=2 * model.body_mass, **kw)
+    on &= (Fs[:, 2] >= 40.0) & half.feasible  # halved, the plate is below its threshold under 40 N
+    np.testing.assert_allclose(half.residual_force[on], 0.5 * Fs[on], atol=tol)
+
+
+
+def test_bad_loads(model, pushed):
+    from muscleik.retarget.grf import ForcePlates, Plate, plate_loads
+    from muscleik.retarget.readers import MocapError
+
+    qs, _, pts, Fs, Ts = pushed
+    T = len(qs)
+    far = ForcePlates("far.mot", np.arange(T) / PUSH_RATE, (Plate("plate1", Fs, pts + [0.0, 1.0, 0.0], Ts),))
+    with pytest.raises(MocapError, match=r"far.mot: plate 'plate1' is loaded with its centre of pressure 0\.\d\d m "
+                                         r"from the nearest foot at frame \d+ .*does not match this clip"):
+        plate_loads(model, qs, far)
+    short = ForcePlates("short.mot", np.arange(T - 1) / PUSH_RATE, (Plate("p", Fs[1:], pts[1:], Ts[1:]),))
+    with pytest.raises(MocapError, match="resample first"):
+        plate_loads(model, qs, short)
+    mo, _ = dyn.demand(model, qs, PUSH_RATE, cutoff_hz=None)
+    bad = pts[:, None].copy()
+    bad[5, 0, 1] = np.nan
+    with pytest.raises(dyn.DynamicsError, match="point is not finite"):
+        dyn.external_generalised(model, mo, np.full((T, 1), model.m.body("calcn_r").id), bad, Fs[:, None], Ts[:, None])

@@ -176,6 +176,80 @@ def test_real_walk_residuals_are_reported_and_moderate(walk):
     assert np.mean(d.contact_force[:, :, 2].sum(axis=1)) == pytest.approx(w, rel=0.1)
 
 
+def test_real_walk_plates_enter_as_known_loads(walk, model):
+    """By default the plates' forces, centres of pressure and free moments are known loads on
+    the feet (as OpenSim's static optimisation takes them). Oracles: the subject mass the forces
+    are scaled by, read off the plates, against the mass in the trial's own OpenSim scaling setup
+    (`subject01_Setup_Scale.xml`: 72.6 kg); the centres of pressure lie under the model's feet
+    in the ground frame the treadmill clip is carried into (on the belt they travel 0.6 m per
+    stance)."""
+    from muscleik.retarget.core import dynamic_statics
+    from muscleik.retarget.grf import plate_loads
+
+    s = walk.summary()
+    assert s["grf_as_loads"] and s["subject_mass_kg"] == pytest.approx(72.6, rel=0.02)
+    assert s["grf_scale"] == pytest.approx(model.body_mass / s["subject_mass_kg"])
+    assert s["statics_infeasible"] == 0 and "reserve_frames" in s
+    p = walk.prepared
+    loads = plate_loads(model, walk.q, p.plates.filtered(p.clip.rate, 6.0), scale=s["grf_scale"], stance=p.contact)
+    inside = []
+    for k in range(p.n_frames):
+        st = model.evaluate(walk.q[k], bounds=False)
+        for j in np.flatnonzero(loads.side[k] != ""):
+            x = st.contact_pos[[i for i, c in enumerate(model.contacts) if c.side == loads.side[k, j]], 0]
+            inside.append(x.min() - 0.05 <= loads.point[k, j, 0] <= x.max() + 0.05)
+    assert len(inside) > 150 and np.mean(inside) > 0.9
+    # a foot on a plate has no contact unknowns: its ground force is the plate's, scaled
+    for j, side in enumerate(("r", "l")):
+        np.testing.assert_allclose(walk.dynamics.contact_force[:, j], loads.foot_force(side), atol=1e-9)
+    # the other choice: stance only, ground forces solved for. Its residuals are smaller, bought
+    # with horizontal ground forces the plates contradict (the reason loads are the default)
+    solved = dynamic_statics(model, p, walk.q, grf_loads=False)
+    assert not solved.grf_loads
+    assert np.sqrt(np.mean(np.sum(solved.residual_force**2, axis=1))) < s["residual_force_rms_n"]
+    for j, side in enumerate(("r", "l")):
+        d = solved.contact_force[:, j, 0] - loads.foot_force(side)[:, 0]
+        assert np.sqrt(np.mean(d**2)) > 0.5 * np.sqrt(np.mean(loads.foot_force(side)[:, 0] ** 2))
+
+
+def test_plates_as_loads_bad_input(model, tmp_path):
+    from types import SimpleNamespace
+
+    from muscleik.retarget.core import dynamic_statics
+
+    p = _prepare(model, WALK)  # no plates
+    q = np.array([model.standing_posture()] * 5)
+    with pytest.raises(MocapError, match="need a force file"):
+        dynamic_statics(model, p, q, grf_loads=True)
+    p = _prepare(model, WALK, grf=str(WALK_GRF))
+    with pytest.raises(MocapError, match="subject mass must be a positive number"):
+        dynamic_statics(model, p, p_q(model, p), grf_loads=True, subject_mass=-1.0)
+    # plates from another place (the walk's plates 1 m to the side of the clip): a clear error
+    far = replace_plates(p, [0.0, 1.0, 0.0])
+    with pytest.raises(MocapError, match="does not match this clip"):
+        dynamic_statics(model, far, p_q(model, p), grf_loads=True)
+
+
+def p_q(model, p):
+    """Postures standing over the clip's feet: the model's reference posture moved along the
+    pelvis targets (enough for the plates to find the feet near them, and cheap)."""
+    q0 = model.standing_posture()
+    st = model.evaluate(q0, bodies=("pelvis",))
+    qs = np.repeat(q0[None], p.n_frames, axis=0)
+    qs[:, :3] += p.pelvis_pos - st.body_pos["pelvis"]
+    return qs
+
+
+def replace_plates(p, offset):
+    from dataclasses import replace
+
+    from muscleik.retarget.grf import ForcePlates, Plate
+
+    pl = ForcePlates(p.plates.source, p.plates.times,
+                     tuple(Plate(x.name, x.force, x.point + np.asarray(offset), x.torque) for x in p.plates.plates))
+    return replace(p, plates=pl)
+
+
 def test_real_walk_joint_angles_against_opensim(walk):
     """Hip, knee and ankle flexion against OpenSim's IK of the same walk. The offset removed is
     reported; the shape must agree (figures in docs/retarget.md)."""

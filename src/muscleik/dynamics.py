@@ -184,3 +184,39 @@ def root_residual(model, mo: Motion, demand_: np.ndarray, external: np.ndarray |
             r = r - external[k]
         out[k] = r[: model.n_root]
     return out
+
+
+def external_generalised(model, mo: Motion, body: np.ndarray, point: np.ndarray, force: np.ndarray,
+                         torque: np.ndarray) -> np.ndarray:
+    """(T, n) generalised forces of known external loads in the model's independent coordinates:
+    per frame k and load j a force `force[k, j]` (N, world) applied at the world point
+    `point[k, j]` (m) fixed to body `body[k, j]` (a MuJoCo body id; −1: no load), and a free
+    torque `torque[k, j]` (N·m, world). τ = Gᵀ (J_pᵀ F + J_rᵀ T) at the motion's filtered postures
+    (the same postures the demand is taken at), with J_p the point's translational Jacobian and
+    J_r the body's rotational one (MuJoCo's `mj_jac`), as an applied `xfrc_applied` wrench."""
+    body = np.asarray(body, int)
+    T = len(mo.q)
+    if body.ndim != 2 or body.shape[0] != T:
+        raise DynamicsError(f"loads need one body per frame and load (T={T}, loads), got shape {body.shape}")
+    for name, a in (("point", point), ("force", force), ("torque", torque)):
+        if np.shape(a) != body.shape + (3,):
+            raise DynamicsError(f"load {name} must have shape {body.shape + (3,)}, got {np.shape(a)}")
+        if not np.isfinite(np.asarray(a)[body >= 0]).all():
+            raise DynamicsError(f"load {name} is not finite where a load is applied")
+    m = model.m
+    d = mujoco.MjData(m)
+    jac, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    out = np.zeros((T, model.n))
+    for k in range(T):
+        on = np.flatnonzero(body[k] >= 0)
+        if not on.size:
+            continue
+        d.qpos[:] = mo.qpos[k]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        tau = np.zeros(m.nv)
+        for j in on:
+            mujoco.mj_jac(m, d, jac, jacr, np.asarray(point[k, j], float), int(body[k, j]))
+            tau += jac.T @ force[k, j] + jacr.T @ torque[k, j]
+        out[k] = model.coupling(mo.q[k]).T @ tau
+    return out

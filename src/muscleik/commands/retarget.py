@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 import socket
 import sys
@@ -26,6 +27,14 @@ def register(sub) -> None:
     p.add_argument("--grf", default=None, metavar="FILE",
                    help="force plates (.mot/.sto external loads or .c3d): stance from the plates")
     p.add_argument("--grf-threshold", type=non_negative_float, default=20.0, metavar="N", help="loaded-plate force (default 20 N)")
+    p.add_argument("--grf-as-loads", action=argparse.BooleanOptionalAction, default=True,
+                   help="with --grf: the plates' forces, centres of pressure and free moments are known loads on the "
+                        "feet, the root residuals measure how kinematics and plates disagree (default); "
+                        "--no-grf-as-loads: plates give stance only, the ground forces are solved for")
+    p.add_argument("--subject-mass", type=positive_float, default=None, metavar="KG",
+                   help="subject mass for scaling the plates' forces to the model (default: from the plates)")
+    p.add_argument("--no-reserves", action="store_true",
+                   help="no reserve actuators: frames the muscles cannot hold stay infeasible")
     p.add_argument("--treadmill-speed", type=finite_float, default=None, metavar="M_S",
                    help="belt speed (m/s; 0: overground); default: estimated from the feet")
     p.add_argument("--reference", default=None, metavar="FILE",
@@ -52,7 +61,8 @@ def _options(args):
     return RetargetOptions(map=args.map, criterion=args.criterion, scale=args.scale, fit=not args.no_fit,
                            plot=not args.no_plot, model=args.model, grf=args.grf, grf_threshold=args.grf_threshold,
                            treadmill_speed=args.treadmill_speed, reference=args.reference, cutoff_hz=args.cutoff,
-                           dynamics=not args.no_dynamics, video=not args.no_video)
+                           dynamics=not args.no_dynamics, video=not args.no_video, grf_loads=args.grf_as_loads,
+                           subject_mass=args.subject_mass, reserves=not args.no_reserves)
 
 
 def cmd_check_map(args) -> int:

@@ -53,6 +53,12 @@ class RetargetOptions:
     treadmill_speed: float | None = None  # m/s; None: estimate the belt from the feet; 0: overground
     grf: str | None = None  # force-plate file (.mot/.sto/.c3d): stance from the plates
     grf_threshold: float = 20.0  # N, vertical force of a loaded plate
+    # the plates' forces as known loads on the feet (else: stance only, contact forces solved for);
+    # default on: see `dynamic_statics` and the docs (the solved contact forces disagree with the
+    # plates by about the plates' own horizontal forces)
+    grf_loads: bool = True
+    subject_mass: float | None = None  # kg, for scaling the plates' forces (None: from the plates)
+    reserves: bool = True  # reserve actuators on the joints in frames the muscles cannot hold
     cutoff_hz: float = 6.0  # low-pass of the postures before the inverse dynamics
     dynamics: bool = True  # muscle forces from the clip's inverse dynamics (timed input)
     residual_force: float = 1.0  # N and N·m: root residuals priced like OpenSim's 1 N actuators
@@ -478,13 +484,28 @@ class RetargetResult:
         out["flight_frames"] = int(p.flight.sum())
         d = self.dynamics
         if d is not None:
-            out["residual_force_rms_n"] = rms(np.linalg.norm(d.residual_force, axis=1))
-            out["residual_moment_rms_nm"] = rms(np.linalg.norm(d.residual_moment, axis=1))
-            out["residual_force_rms_xyz_n"] = [rms(d.residual_force[:, i]) for i in range(3)]
-            out["residual_moment_rms_xyz_nm"] = [rms(d.residual_moment[:, i]) for i in range(3)]
-            out["residual_force_peak_n"] = float(np.linalg.norm(d.residual_force, axis=1).max())
+            ok = np.isfinite(d.residual_force).all(axis=1)  # solved frames (the others: statics_infeasible)
+            rf, rm = d.residual_force[ok], d.residual_moment[ok]
+            out["residual_force_rms_n"] = rms(np.linalg.norm(rf, axis=1))
+            out["residual_moment_rms_nm"] = rms(np.linalg.norm(rm, axis=1))
+            out["residual_force_rms_xyz_n"] = [rms(rf[:, i]) for i in range(3)]
+            out["residual_moment_rms_xyz_nm"] = [rms(rm[:, i]) for i in range(3)]
+            out["residual_force_peak_n"] = float(np.linalg.norm(rf, axis=1).max()) if len(rf) else float("nan")
             out["body_weight_n"] = float(self.model.body_mass * 9.81)
             out["cutoff_hz"] = d.cutoff_hz
+            out["grf_as_loads"] = bool(d.grf_loads)
+            if d.grf_loads:
+                out["subject_mass_kg"] = d.subject_mass_kg
+                out["grf_scale"] = d.grf_scale
+            if d.reserve is not None:
+                used = np.any(d.reserve != 0, axis=1)
+                peak = np.abs(d.reserve).max(axis=0)
+                joints = self.model.coord_names[self.model.n_root:]
+                out["reserve_frames"] = int(used.sum())
+                out["reserve_rms_nm"] = rms(np.linalg.norm(d.reserve, axis=1))
+                out["reserve_peak_nm"] = {j: float(v) for j, v in zip(joints, peak) if v > 0}
+            if d.residual_retried is not None:
+                out["residual_retried_frames"] = int(d.residual_retried.sum())
         implied = knee_vs_markers(self.model, p, self.q, self.q_ref)
         if implied:
             out.update(implied)
@@ -508,6 +529,12 @@ class DynamicsResult:
     residual_moment: np.ndarray  # (T, 3) N·m, world, about the pelvis origin
     contact_force: np.ndarray  # (T, 2, 3) N: summed ground force per foot (r, l)
     cutoff_hz: float | None
+    reserve: np.ndarray | None = None  # (T, n − n_root) N·m reserve torques per joint (0: the muscles sufficed)
+    first_failed: np.ndarray | None = None  # (T,) the first solve failed (then retried, see `_rescue`)
+    residual_retried: np.ndarray | None = None  # (T,) solved with RETRY_RESIDUAL_FACTOR × cheaper residuals
+    grf_loads: bool = False  # the plates' forces were known loads (else contact unknowns)
+    grf_scale: float | None = None  # model mass / subject mass applied to the plates' forces
+    subject_mass_kg: float | None = None
 
 
 def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -574,7 +601,9 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
                         err[f"{kind}_{side}_m"][k] = np.linalg.norm(Lk[n] - prep.points[n][k])
     dynres = None
     if opts.dynamics and T >= 3:
-        dynres = dynamic_statics(model, prep, q, cutoff_hz=opts.cutoff_hz, residual_force=opts.residual_force)
+        dynres = dynamic_statics(model, prep, q, cutoff_hz=opts.cutoff_hz, residual_force=opts.residual_force,
+                                 grf_loads=opts.grf_loads and prep.plates is not None, subject_mass=opts.subject_mass,
+                                 grf_threshold=opts.grf_threshold, reserves=opts.reserves)
         forces, feasible = dynres.forces, dynres.feasible
     reference = compare_reference(model, prep, q, opts.reference) if opts.reference else None
     return RetargetResult(prep, q, [s.status for s in states], forces, feasible, err, solve_s,
@@ -680,25 +709,86 @@ def between_goals(a, b, max_move: float = BETWEEN_MOVE_M) -> list:
 
 
 # =========================================================================== dynamics
-STANCE_CONTACT_Z = 0.01  # m: points of a stance foot this close to its lowest point carry its force
+STANCE_CONTACT_Z = 0.01
+# A frame the statics cannot solve is tried again, in this order (each reported per frame):
+# (1) with the root residuals RETRY_RESIDUAL_FACTOR × cheaper. At the default price (1 N against
+# activations) the QP's Hessian spans 1e-4 (contact edges) to 3e7 (residuals), and daqp stops at
+# its iteration limit on some frames that are feasible (a second solver, and a linear program,
+# solve them): frames whose only contact is a toe tip, at toe-off. Ten times cheaper changes the
+# residual of the frames that solve both ways by < 1 %.
+# (2) reserve actuators: joint torques r on the rows the muscles fall short on, the smallest such
+# (least squares, from the statics' own relaxation), × (1 + margin) so the frame solves strictly
+# inside the muscles' reach; the margins are tried in turn.
+RETRY_RESIDUAL_FACTOR = 10.0
+RESERVE_MARGINS = (1e-3, 1e-2, 0.1, 0.5)
+RESERVE_FLOOR_NM = 1e-3  # N·m added to each reserve's size with the margin (shortfalls at round-off level)
+
+
+def _rescue(model: Model, statics, st, mask, demand, rw, failed, reserves: bool):
+    """(result, reserve (n − n_root,) N·m, retried) for a frame whose statics failed: see above.
+    With reserves, B f + J_cᵀλ + r_root + r_joint = M q̈ + c − τ_g."""
+    none = np.zeros(model.n - model.n_root)
+    cheap = (rw[0] * RETRY_RESIDUAL_FACTOR, rw[1] * RETRY_RESIDUAL_FACTOR)
+    res = statics.solve(st, mask, demand=demand, residual_weight=cheap, warm=False)
+    if res.feasible:
+        return res, none, True
+    if not reserves:
+        return failed, none, False
+    s = np.zeros(model.n)
+    for name, v in res.infeasible_dofs:
+        s[model.index[name]] = v
+    s[: model.n_root] = 0.0  # the root has its residuals already
+    if not np.any(s):
+        return failed, none, False
+    for eps in RESERVE_MARGINS:
+        r = s * (1.0 + eps) + np.sign(s) * RESERVE_FLOOR_NM
+        res = statics.solve(st, mask, demand=demand - r, residual_weight=rw, warm=False)
+        if res.feasible:
+            return res, r[model.n_root:], False
+    return failed, none, False
 
 
 def dynamic_statics(model: Model, prep: Prepared, q: np.ndarray, *, cutoff_hz: float | None = 6.0,
-                    residual_force: float = 1.0) -> DynamicsResult:
+                    residual_force: float = 1.0, grf_loads: bool = False, subject_mass: float | None = None,
+                    grf_threshold: float = 20.0, reserves: bool = True) -> DynamicsResult:
     """Muscle forces frame by frame from the motion's inverse dynamics: B f + J_cᵀλ + r =
     M q̈ + c − τ_g, contacts only at the feet in stance (none in flight), root residuals r priced
     like OpenSim's residual actuators of optimal force `residual_force` (N, N·m) against the
-    muscles' activations (our muscle cost is (f/A)² with A = f0/max f0)."""
+    muscles' activations (our muscle cost is (f/A)² with A = f0/max f0).
+
+    `grf_loads` (needs `prep.plates`): the plates' measured forces, centres of pressure and free
+    moments are known loads on the feet they touch (as OpenSim's static optimisation takes its
+    external loads), entering the demand as Jᵀ F at the centre of pressure; a foot so loaded has no
+    contact unknowns, and the root residual is then what kinematics and plates disagree on. The
+    forces are × model mass / subject mass (`subject_mass` kg, None: from the plates, see
+    `grf.subject_mass`): the model is not scaled to the subject."""
     from muscleik import dynamics as dyn
     from muscleik.statics import Statics
 
     mo, D = dyn.demand(model, q, prep.clip.rate, cutoff_hz)
+    T = len(q)
+    loads = None
+    if grf_loads:
+        from muscleik.retarget.grf import plate_loads
+        from muscleik.retarget.grf import subject_mass as plates_mass
+
+        if prep.plates is None:
+            raise MocapError(f"{prep.clip.source}: the plates' forces as known loads need a force file (--grf)")
+        plates = prep.plates if cutoff_hz is None else prep.plates.filtered(prep.clip.rate, cutoff_hz)
+        mass = plates_mass(plates, D[:, 2] / model.body_mass) if subject_mass is None else float(subject_mass)
+        if not (np.isfinite(mass) and mass > 0):
+            raise MocapError(f"subject mass must be a positive number of kg, got {subject_mass}")
+        loads = plate_loads(model, mo.q, plates, grf_threshold, model.body_mass / mass, stance=prep.contact)
+        ext = dyn.external_generalised(model, mo, loads.body, loads.point, loads.force, loads.torque)
+        D = D - ext
     statics = Statics(model, "contact")
     w = residual_force / float(model.muscle.f0.max())
-    T = len(q)
     nm = len(model.muscle_names)
     forces = np.full((T, nm), np.nan)
     feasible = np.zeros(T, bool)
+    short = np.zeros(T, bool)  # the first solve failed
+    retried = np.zeros(T, bool)  # solved with cheaper root residuals
+    reserve = np.zeros((T, model.n - model.n_root))
     rf, rm = np.zeros((T, 3)), np.zeros((T, 3))
     cf = np.zeros((T, 2, 3))
     side_of = np.array([c.side for c in model.contacts])
@@ -708,16 +798,27 @@ def dynamic_statics(model: Model, prep: Prepared, q: np.ndarray, *, cutoff_hz: f
         # wherever the tracking left it: the floor height comes from markers, not from the plates
         mask = np.zeros(len(side_of), bool)
         for s in SIDES:
-            if prep.contact[s][k]:
+            if prep.contact[s][k] and not (loads is not None and loads.on(s)[k]):
                 z = np.where(side_of == s, st.contact_pos[:, 2], np.inf)
                 mask |= z <= z.min() + STANCE_CONTACT_Z
         res = statics.solve(st, mask, demand=D[k], residual_weight=(w, w))
+        short[k] = not res.feasible
+        if not res.feasible:
+            res, reserve[k], retried[k] = _rescue(model, statics, st, mask, D[k], (w, w), res, reserves)
         feasible[k] = res.feasible
         forces[k] = res.forces
-        rf[k], rm[k] = res.residual_force, res.residual_moment
+        # an unsolved frame has no residuals (NaN, left out of the figures and counted apart)
+        rf[k], rm[k] = (res.residual_force, res.residual_moment) if res.feasible else (np.nan, np.nan)
         for j, s in enumerate(SIDES):
             cf[k, j] = res.contact_forces[side_of == s].sum(axis=0)
-    return DynamicsResult(D, forces, feasible, rf, rm, cf, cutoff_hz)
+    if loads is not None:
+        for j, s in enumerate(SIDES):
+            cf[:, j] += loads.foot_force(s)
+    return DynamicsResult(D, forces, feasible, rf, rm, cf, cutoff_hz, reserve=reserve, first_failed=short,
+                          residual_retried=retried,
+                          grf_loads=loads is not None,
+                          grf_scale=None if loads is None else loads.scale,
+                          subject_mass_kg=None if loads is None else mass)
 
 
 # =========================================================================== reference
@@ -879,13 +980,18 @@ def write_outputs(result: RetargetResult, outdir: str | Path, plot: bool = True,
     if d is not None:
         with open(out / "residuals.csv", "w", newline="") as f:
             w = csv.writer(f)
+            joints = model.coord_names[model.n_root:]
+            reserve = d.reserve if d.reserve is not None else np.zeros((p.n_frames, len(joints)))
             w.writerow(["time_s", "residual_fx_N", "residual_fy_N", "residual_fz_N", "residual_mx_Nm", "residual_my_Nm",
                         "residual_mz_Nm", "ground_r_fx_N", "ground_r_fy_N", "ground_r_fz_N", "ground_l_fx_N",
-                        "ground_l_fy_N", "ground_l_fz_N", "stance_r", "stance_l"])
+                        "ground_l_fy_N", "ground_l_fz_N", "stance_r", "stance_l"]
+                       + [f"reserve_{j}_Nm" for j in joints] + ["residual_retried"])
+            retried = d.residual_retried if d.residual_retried is not None else np.zeros(p.n_frames, bool)
             for k in range(p.n_frames):
                 w.writerow([f"{p.times[k]:.6f}"] + [f"{v:.6g}" for v in (*d.residual_force[k], *d.residual_moment[k],
                                                                           *d.contact_force[k].ravel())]
-                           + [int(p.contact["r"][k]), int(p.contact["l"][k])])
+                           + [int(p.contact["r"][k]), int(p.contact["l"][k])]
+                           + [f"{v:.6g}" for v in reserve[k]] + [int(retried[k])])
     write_mot(out / "angles.mot", result)
     summary = result.summary()
     if plot:

@@ -71,6 +71,33 @@ class ForcePlates:
             out.append(Plate(p.name, *arrs))
         return ForcePlates(self.source, np.asarray(times, float), tuple(out))
 
+    def filtered(self, rate: float, cutoff_hz: float) -> "ForcePlates":
+        """Plates low-pass filtered as the kinematics are (zero-lag Butterworth at `cutoff_hz`,
+        samples at `rate` Hz; axes with z up, the floor horizontal). What is filtered is each
+        plate's wrench about the origin, force F and moment M = p × F + T, which is continuous
+        through heel strike and toe-off (the centre of pressure is not: it is undefined while the
+        plate is unloaded); the centre of pressure (on the floor plane, the median height of the
+        loaded samples) and the free torque are then taken from the filtered wrench, as a gait
+        lab computes them from a plate's outputs."""
+        from muscleik.dynamics import lowpass
+
+        out = []
+        for p in self.plates:
+            loaded = p.force[:, 2] > 1e-9
+            z0 = float(np.median(p.point[loaded, 2])) if loaded.any() else 0.0
+            M = np.cross(p.point, p.force) + p.torque
+            F = lowpass(p.force, rate, cutoff_hz)
+            M = lowpass(M, rate, cutoff_hz)
+            P = p.point.copy()
+            ok = F[:, 2] > 1e-6 * max(1.0, float(np.abs(F[:, 2]).max()))
+            P[ok, 0] = (z0 * F[ok, 0] - M[ok, 1]) / F[ok, 2]
+            P[ok, 1] = (M[ok, 0] + z0 * F[ok, 1]) / F[ok, 2]
+            P[ok, 2] = z0
+            Tq = M - np.cross(P, F)  # what the force at the centre of pressure leaves: the free moment
+            Tq[~ok] = 0.0
+            out.append(Plate(p.name, F, P, Tq))
+        return ForcePlates(self.source, self.times, tuple(out))
+
     def transformed(self, A: np.ndarray, scale: float = 1.0, offset: np.ndarray | None = None) -> "ForcePlates":
         """Plates in other axes: force and torque rotated by A, points by A then × scale + offset."""
         off = np.zeros(3) if offset is None else offset
@@ -196,3 +223,104 @@ def vertical_force(plates: ForcePlates, up: np.ndarray) -> np.ndarray:
     """(N,) total force along `up` of all plates (N)."""
     up = np.asarray(up, float) / np.linalg.norm(up)
     return np.sum([p.force @ up for p in plates.plates], axis=0)
+
+
+@dataclass(frozen=True)
+class PlateLoads:
+    """The plates as known loads on the model's feet, per frame k and plate j (T frames, P
+    plates): `side` ("r", "l" or "" where the plate is not loaded), the foot `body` (MuJoCo id,
+    −1 where not loaded), `point` (m), `force` (N) and `torque` (N·m, free moment), world axes,
+    forces already × `scale`."""
+
+    side: np.ndarray  # (T, P) str
+    body: np.ndarray  # (T, P) int
+    point: np.ndarray  # (T, P, 3)
+    force: np.ndarray  # (T, P, 3)
+    torque: np.ndarray  # (T, P, 3)
+    scale: float
+
+    def on(self, side: str) -> np.ndarray:
+        """(T,) frames where some plate loads foot `side`."""
+        return np.any(self.side == side, axis=1)
+
+    def foot_force(self, side: str) -> np.ndarray:
+        """(T, 3) summed plate force on foot `side` (N, scaled)."""
+        return np.sum(np.where((self.side == side)[:, :, None], self.force, 0.0), axis=1)
+
+
+def subject_mass(plates: ForcePlates, com_acc_z: np.ndarray, gravity: float = 9.81) -> float:
+    """Subject mass (kg) from the plates at the clip's frames and the body's vertical COM
+    acceleration (m/s², same frames): Σ F_z = m Σ (g + z̈_com) over the clip. Over whole gait
+    cycles z̈_com averages out and this is the mean vertical force / g; over part of a cycle the
+    acceleration term corrects it. (A least-squares fit frame by frame weights the frames by
+    g + z̈_com, that is by the model's vertical accelerations, which are not the subject's: on the
+    public treadmill run it gave 68.7 kg, this 65.5 kg, against the 65.9 kg of the trial's own
+    scaling setup; on the walk 72.8 kg against 72.6 kg.)"""
+    fz = vertical_force(plates, np.array([0.0, 0.0, 1.0]))
+    a = gravity + np.asarray(com_acc_z, float)
+    den = float(a.sum())
+    m = float(fz.sum() / den) if den > 0 else float("nan")
+    if not (np.isfinite(m) and m > 0):
+        raise MocapError(f"{plates.source}: the plates' vertical force does not carry a body (mean "
+                         f"{float(np.mean(fz)):.1f} N): check the force file's axes, or give the subject mass")
+    return m
+
+
+def plate_loads(model, qs: np.ndarray, plates: ForcePlates, threshold: float = STANCE_THRESHOLD_N,
+                scale: float = 1.0, radius: float = COP_FOOT_RADIUS_M, stance: dict | None = None) -> PlateLoads:
+    """Known loads on the model's feet at postures `qs` (T, nq) from plates at the same frames in
+    the model's world (x forward, z up). A plate loads a foot in the frames its vertical force
+    exceeds `threshold` (below it the force is taken as zero, as gait labs zero it: the centre of
+    pressure of an unloaded plate is noise); it loads the foot whose contact points are nearest to
+    its centre of pressure (horizontally), applied to that foot's heel bone (calcaneus), as OpenSim's
+    external loads of these trials are: with the centre of pressure on the toes at push-off, the
+    toes as their own segment would need 10–15 N·m about the mtp joint that MyoLeg's toe flexors do
+    not have (the plantar fascia, passive, carries it in a foot); on the heel bone the mtp joint
+    carries only the toes' own motion. A loaded plate whose centre of pressure is more
+    than `radius` from every foot raises: the force file does not match the clip (another trial,
+    other axes or another lab origin). `stance` (side -> (T,) bool, from the unfiltered plates):
+    a plate loads a foot only in that foot's stance frames (and there whatever its force), so that
+    filtered plates do not put ground forces into flight frames."""
+    qs = np.asarray(qs, float)
+    T, P = len(qs), len(plates.plates)
+    if len(plates.times) != T:
+        raise MocapError(f"{plates.source}: {len(plates.times)} plate samples for {T} frames (resample first)")
+    if not (np.isfinite(scale) and scale > 0):
+        raise MocapError(f"force scale must be a positive number, got {scale}")
+    side = np.full((T, P), "", dtype="<U1")
+    body = np.full((T, P), -1, int)
+    point = np.zeros((T, P, 3))
+    force = np.zeros((T, P, 3))
+    torque = np.zeros((T, P, 3))
+    sides = sorted({c.side for c in model.contacts})
+    idx = {s: np.array([i for i, c in enumerate(model.contacts) if c.side == s]) for s in sides}
+    bodies = {s: model.m.body(f"calcn_{s}").id for s in sides}
+    loaded = np.array([p.force[:, 2] > threshold for p in plates.plates])  # (P, T)
+    if stance is not None:
+        touching = np.array([p.force[:, 2] > 0.0 for p in plates.plates]) & np.any(list(stance.values()), axis=0)
+    else:
+        touching = loaded
+    far = []
+    for k in np.flatnonzero((loaded | touching).any(axis=0)):
+        cp = model.evaluate(qs[k], bounds=False).contact_pos
+        for j, p in enumerate(plates.plates):
+            if not (loaded[j, k] or touching[j, k]):
+                continue
+            c = p.point[k]
+            dist = {s: float(np.min(np.linalg.norm((cp[i] - c)[:, :2], axis=1))) for s, i in idx.items()}
+            s = min(dist, key=dist.get)
+            if dist[s] > radius:
+                if loaded[j, k]:
+                    far.append((k, p.name, dist[s]))
+                continue
+            if not touching[j, k] or (stance is not None and not stance[s][k]):
+                continue
+            side[k, j] = s
+            body[k, j] = bodies[s]
+            point[k, j], force[k, j], torque[k, j] = c, scale * p.force[k], scale * p.torque[k]
+    if far:
+        k, name, d = far[0]
+        raise MocapError(f"{plates.source}: plate {name!r} is loaded with its centre of pressure {d:.2f} m from "
+                         f"the nearest foot at frame {k} ({len(far)} loaded samples farther than {radius:.2f} m): "
+                         "the force file does not match this clip (another trial, other axes or another origin)")
+    return PlateLoads(side, body, point, force, torque, scale)
