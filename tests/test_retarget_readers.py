@@ -105,6 +105,38 @@ def test_grf_plates_from_opensim_files():
     assert len(run.plates) == 2 and run.rate == pytest.approx(60.0, rel=0.01)
 
 
+def test_c3d_force_platforms_against_opensims_reading():
+    """A vendor C3D (Vicon Nexus 1.8, two type-2 AMTI-style plates, 2000 Hz) read through ezc3d,
+    against OpenSim's own reading of the same trial (its C3D adapter's reference output, written
+    in 2018 with BTK, a C3D library independent of ezc3d): force (N), centre of pressure (mm in
+    the file) and free moment (N·mm in the file) of both plates, on the file's time base."""
+    g = read_grf(DATA / "opensim_walking5_excerpt.c3d")
+    assert [p.name for p in g.plates] == ["platform1", "platform2"]
+    assert g.rate == pytest.approx(2000.0) and g.times[0] == pytest.approx(1.90)  # the trial's clock
+    ref = read_storage(DATA / "opensim_walking5_grfs_excerpt.sto")
+    k = np.searchsorted(g.times, ref.time - 1e-9)
+    np.testing.assert_allclose(g.times[k], ref.time, atol=1e-9)
+    for i, p in enumerate(g.plates, 1):
+        F = np.stack([ref.column(f"f{i}_{a}") for a in (1, 2, 3)], axis=1)
+        P = np.stack([ref.column(f"p{i}_{a}") for a in (1, 2, 3)], axis=1) * 1e-3
+        M = np.stack([ref.column(f"m{i}_{a}") for a in (1, 2, 3)], axis=1) * 1e-3
+        np.testing.assert_allclose(p.force[k], F, atol=1e-4)
+        loaded = F[:, 2] > 20.0  # the centre of pressure is defined where the plate is loaded
+        assert loaded.sum() >= 4
+        np.testing.assert_allclose(p.point[k][loaded], P[loaded], atol=1e-6)
+        np.testing.assert_allclose(p.torque[k], M, atol=1e-6)
+    assert g.plates[0].force[:, 2].max() > 700.0  # a foot strike on plate 1 in this excerpt
+
+
+def test_c3d_without_platforms_or_file(tmp_path):
+    with pytest.raises(MocapError, match="no such file"):
+        read_grf(tmp_path / "none.c3d")
+    bad = tmp_path / "bad.c3d"
+    bad.write_bytes(b"not a c3d file" * 40)
+    with pytest.raises(MocapError, match="bad.c3d: force platforms could not be read"):
+        read_grf(bad)
+
+
 def test_grf_time_range_must_cover_the_clip():
     walk = read_grf(DATA / "gait2392_walk_grf.mot")
     walk.check_covers(0.0, 2.5)

@@ -174,10 +174,13 @@ def _read_c3d_plates(path: Path) -> ForcePlates:
     if not plats:
         raise MocapError(f"{path}: the C3D file has no FORCE_PLATFORM data")
     rate = float(c["header"]["analogs"]["frame_rate"])
+    if not rate > 0:  # some writers (a Kistler file seen) leave the header's rate 0 and set ANALOG:RATE
+        rate = float(np.ravel(c["parameters"].get("ANALOG", {}).get("RATE", {}).get("value", [0.0]))[0])
     if not rate > 0:
-        raise MocapError(f"{path}: analog rate must be > 0, got {rate}")
+        raise MocapError(f"{path}: analog rate must be > 0 (header and ANALOG:RATE), got {rate}")
     n = np.asarray(plats[0]["force"]).shape[1]
-    first = float(c["header"]["points"]["first_frame"]) / float(c["header"]["points"]["frame_rate"] or rate)
+    point_rate = float(c["header"]["points"]["frame_rate"])
+    first = float(c["header"]["points"]["first_frame"]) / point_rate if point_rate > 0 else 0.0
     times = first + np.arange(n) / rate
     out = []
     for i, pf in enumerate(plats):
