@@ -4,7 +4,10 @@ and on a real walk (`retarget_walk_fps`, the committed OpenSim example treadmill
 The clip's markers are the model's own sites at postures between standing and a squat, written
 as a TRC file and read back, so the whole path (reader, map, scaling, goals, IK track) is timed.
 The unit of `median`/`p99` is frames/s (p99 is the 1st percentile of per-frame rates, i.e. the
-slow tail); `min_norm_fps` is the same clip with the pseudo-inverse criterion.
+slow tail); `min_norm_fps` is the same clip with the pseudo-inverse criterion. Retargeting runs in
+one process, with the default (predictive) drive; the walk entry also times the stepwise drive
+in the same run as its baseline. Imports are done before timing (a one-time cost, ≈ 0.4 s for
+scipy.signal, that a first retarget in a fresh process pays once).
 """
 
 from __future__ import annotations
@@ -35,6 +38,12 @@ def _clip(model, path: Path) -> None:
     write_trc(path, {n: np.array(v) for n, v in pts.items()}, RATE_HZ, "mm")
 
 
+def _warm_imports() -> None:
+    import scipy.signal  # noqa: F401  (the dynamics' filter)
+
+    import muscleik.dynamics  # noqa: F401
+
+
 def _run(model, path: Path, criterion: str) -> tuple[float, np.ndarray, dict]:
     from muscleik.retarget.core import Progress, RetargetOptions, retarget
 
@@ -62,6 +71,7 @@ def retarget_fps() -> dict:
     from muscleik.model import Model
 
     model = Model()
+    _warm_imports()
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "squat.trc"
         _clip(model, path)
@@ -76,6 +86,8 @@ def retarget_fps() -> dict:
         "min_norm_fps": sn["frames_per_s"], "min_norm_median_fps": float(np.median(rate_n)),
         "target_fps": 500.0, "frames_not_ok": sm["frames_not_ok"], "criterion": "muscle",
         "clip": f"generated squat, {N_FRAMES} frames at {RATE_HZ:g} Hz, plug_in_gait markers",
+        "drive": "predictive", "processes": 1, "ik_steps": sm["ik_steps"], "timings_s": sm["timings_s"],
+        "min_norm_ik_steps": sn["ik_steps"],
     }
 
 
@@ -91,38 +103,51 @@ def _walk_clip() -> tuple[Path, Path]:
     return walk, grf
 
 
-def retarget_walk_fps() -> dict:
-    """Frames/s retargeting a real walk with the muscle criterion (IK tracking; the inverse
-    dynamics and statics pass afterwards is timed separately), min_norm in the same entry."""
-    from muscleik.model import Model
+def _walk_run(model, walk: Path, grf: Path, criterion: str, drive: str) -> dict:
     from muscleik.retarget.core import Progress, RetargetOptions, retarget
     import muscleik.retarget.core as core
 
+    stamps = []
+
+    class Clock(Progress):
+        def __call__(self, k):
+            stamps.append(time.perf_counter())
+
+    saved = core.Progress
+    core.Progress = Clock
+    try:
+        t0 = time.perf_counter()
+        res = retarget(walk, model, RetargetOptions(criterion=criterion, grf=str(grf), plot=False, video=False,
+                                                    drive=drive))
+        wall = time.perf_counter() - t0
+    finally:
+        core.Progress = saved
+    s = res.summary()
+    rate = 1.0 / np.diff(np.asarray(stamps))
+    return {"fps": s["frames_per_s"], "median_fps": float(np.median(rate)), "p1_fps": float(np.percentile(rate, 1)),
+            "wall_s": wall, "dynamics_s": wall - s["solve_s"], "frames_not_ok": s["frames_not_ok"],
+            "pelvis_rmse_m": s["pelvis_rmse_m"], "foot_rmse_m": s["foot_rmse_m"],
+            "statics_infeasible": s["statics_infeasible"], "residual_force_rms_n": s.get("residual_force_rms_n"),
+            "residual_moment_rms_nm": s.get("residual_moment_rms_nm"), "ik_steps": s["ik_steps"],
+            "timings_s": s["timings_s"], "drive": drive}
+
+
+def retarget_walk_fps() -> dict:
+    """Frames/s retargeting a real walk with the muscle criterion (both IK passes: the
+    minimum-norm pass for the demand and the muscle pass; the inverse dynamics and statics pass
+    afterwards is timed separately as `dynamics_s`), min_norm in the same entry, and the stepwise
+    drive of the muscle criterion as the same-run baseline of the predictive default."""
+    from muscleik.model import Model
+
     model = Model()
+    _warm_imports()
     walk, grf = _walk_clip()
-    out = {}
-    for criterion in ("muscle", "min_norm"):
-        stamps = []
-
-        class Clock(Progress):
-            def __call__(self, k):
-                stamps.append(time.perf_counter())
-
-        saved = core.Progress
-        core.Progress = Clock
-        try:
-            t0 = time.perf_counter()
-            res = retarget(walk, model, RetargetOptions(criterion=criterion, grf=str(grf), plot=False, video=False))
-            wall = time.perf_counter() - t0
-        finally:
-            core.Progress = saved
-        s = res.summary()
-        rate = 1.0 / np.diff(np.asarray(stamps))
-        out[criterion] = {"fps": s["frames_per_s"], "median_fps": float(np.median(rate)), "p1_fps": float(np.percentile(rate, 1)),
-                          "wall_s": wall, "dynamics_s": wall - s["solve_s"], "frames_not_ok": s["frames_not_ok"],
-                          "pelvis_rmse_m": s["pelvis_rmse_m"], "foot_rmse_m": s["foot_rmse_m"]}
-    m, n = out["muscle"], out["min_norm"]
+    m = _walk_run(model, walk, grf, "muscle", "predictive")
+    n = _walk_run(model, walk, grf, "min_norm", "predictive")
+    st = _walk_run(model, walk, grf, "muscle", "stepwise")
     return {"median": m["median_fps"], "p99": m["p1_fps"], "n": 151, "unit": "frames/s", "overall_fps": m["fps"],
             "criterion": "muscle", "min_norm_fps": n["fps"], "min_norm_median_fps": n["median_fps"],
             "min_norm_ratio": n["fps"] / max(m["fps"], 1e-9), "muscle": m, "min_norm": n, "target_fps": 200.0,
+            "drive": "predictive", "processes": 1, "stepwise": st,
+            "speedup_vs_stepwise": m["fps"] / max(st["fps"], 1e-9),
             "clip": "OpenSim gait2392 example walk (treadmill), 151 frames at 60 Hz, opensim_gait2392 map, --grf"}

@@ -30,6 +30,7 @@ FLOOR_PERCENTILE = 5.0
 STANCE_BAND_M = 0.01  # frames whose lowest foot point is this close to the lowest: stance, for the floor
 OFF_TARGET_M = 1e-3  # a frame whose pelvis or toes miss their target by more is "off target"
 SEGMENT_TOLERANCE = 0.3  # a segment's length off the common scale by more than this: mislabelled
+DRIVES = ("predictive", "stepwise")
 FLOOR_CLEARANCE_M = 5e-4  # lowest foot point of a target; within the statics' contact tolerance (1 mm)
 
 
@@ -64,6 +65,13 @@ class RetargetOptions:
     residual_force: float = 1.0  # N and N·m: root residuals priced like OpenSim's 1 N actuators
     reference: str | None = None  # OpenSim IK .mot of the same clip: joint-angle comparison
     video: bool = True
+    # "predictive": each frame starts from a predicted posture (see `track_goals`); "stepwise":
+    # every frame reached from the last by small intermediate goals (slower; the reference path)
+    drive: str = "predictive"
+
+    def __post_init__(self):
+        if self.drive not in DRIVES:
+            raise ValueError(f"retarget option drive={self.drive!r}: choose one of {', '.join(DRIVES)}")
 
 
 @dataclass
@@ -456,6 +464,8 @@ class RetargetResult:
     q_ref: np.ndarray
     dynamics: "DynamicsResult | None" = None
     reference: dict | None = None  # joint -> {"rmse_deg", "offset_deg", "raw_rmse_deg", "frames"}
+    ik_steps: dict = field(default_factory=dict)  # IK steps per pass ("first_pass" only with a demand pass)
+    timings: dict = field(default_factory=dict)  # seconds per stage (prepare, passes, demand, errors, dynamics)
 
     def summary(self) -> dict:
         p = self.prepared
@@ -475,6 +485,7 @@ class RetargetResult:
             "statics_infeasible": int((~self.feasible).sum()),
             "unit_scale": p.unit_scale, "size_scale": p.size_scale,
             "stance_fraction": {s: float(p.contact[s].mean()) for s in SIDES},
+            "ik_steps": dict(self.ik_steps), "timings_s": dict(self.timings),
         }
         for k in ("knee", "ankle"):
             if f"{k}_r_m" in e:
@@ -550,6 +561,9 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
     `opts.dynamics` the muscle forces come from the clip's own inverse dynamics afterwards
     (`dynamic_statics`), with root residuals reported.
     """
+    clock = time.perf_counter
+    timings, steps = {}, {}
+    t = clock()
     if not isinstance(clip, Clip):
         clip = read_clip(clip, scale=opts.scale)
     mapping = load_mapping(opts.map or default_mapping_for(clip))
@@ -558,19 +572,37 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
     prep = prepare(clip, mapping, model, q_ref, opts)
     goals = prep.goals(opts.soft)
     bar = Progress(len(goals), clip.name, progress)
-    t0 = time.perf_counter()
+    t0 = clock()
+    timings["prepare"] = t0 - t
     demand_pass = opts.dynamics and opts.criterion == "muscle" and _goal_takes_demand() and len(goals) >= 3
     if demand_pass:
         # The muscle criterion's statics needs each frame's demand M q̈ + c, which needs the
         # motion: a minimum-norm pass gives it (the targets fix the posture up to the toes).
         from muscleik import dynamics as dyn
 
-        first = track_goals(model, make_ik(model, "min_norm", q_ref, dynamic=True), q_ref, goals, opts)
-        _, D = dyn.demand(model, np.array([st.q for st in first]), clip.rate, opts.cutoff_hz)
+        log = {}
+        first = track_goals(model, make_ik(model, "min_norm", q_ref, dynamic=True, drive=opts.drive), q_ref, goals,
+                            opts, log=log)
+        steps["first_pass"] = log["steps"]
+        t = clock()
+        timings["first_pass"] = t - t0
+        q_first = np.array([st.q for st in first])
+        _, D = dyn.demand(model, q_first, clip.rate, opts.cutoff_hz)
+        timings["demand"] = clock() - t
         goals = [replace(g, demand=D[k]) for k, g in enumerate(goals)]
-    ik = make_ik(model, opts.criterion, q_ref, dynamic=True)  # a clip is timed input
-    states = track_goals(model, ik, q_ref, goals, opts, bar)
-    solve_s = time.perf_counter() - t0
+        # predictive: the muscle pass starts each frame from its last posture moved as the first
+        # pass moved between the two frames (most frames then take one step)
+        guide = q_first if opts.drive == "predictive" else None
+    else:
+        guide = None
+    ik = make_ik(model, opts.criterion, q_ref, dynamic=True, drive=opts.drive)  # a clip is timed input
+    t = clock()
+    log = {}
+    states = track_goals(model, ik, q_ref, goals, opts, bar, guide=guide, log=log)
+    steps["final_pass"] = log["steps"]
+    timings["final_pass"] = clock() - t
+    solve_s = clock() - t0
+    t = clock()
 
     T = len(states)
     q = np.array([s.q for s in states])
@@ -599,15 +631,18 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
                     for side in SIDES:
                         n = sided[kind][side]
                         err[f"{kind}_{side}_m"][k] = np.linalg.norm(Lk[n] - prep.points[n][k])
+    timings["errors"] = clock() - t
     dynres = None
     if opts.dynamics and T >= 3:
+        t = clock()
         dynres = dynamic_statics(model, prep, q, cutoff_hz=opts.cutoff_hz, residual_force=opts.residual_force,
                                  grf_loads=opts.grf_loads and prep.plates is not None, subject_mass=opts.subject_mass,
                                  grf_threshold=opts.grf_threshold, reserves=opts.reserves)
         forces, feasible = dynres.forces, dynres.feasible
+        timings["dynamics"] = clock() - t
     reference = compare_reference(model, prep, q, opts.reference) if opts.reference else None
     return RetargetResult(prep, q, [s.status for s in states], forces, feasible, err, solve_s,
-                          opts.criterion, model, q_ref, dynres, reference)
+                          opts.criterion, model, q_ref, dynres, reference, steps, timings)
 
 
 # =========================================================================== IK driving
@@ -617,28 +652,76 @@ def _goal_takes_demand() -> bool:
     return "demand" in getattr(Goal, "__dataclass_fields__", {})
 
 
-def track_goals(model: Model, ik, q_ref: np.ndarray, goals: list, opts: RetargetOptions, bar=None) -> list:
+def track_goals(model: Model, ik, q_ref: np.ndarray, goals: list, opts: RetargetOptions, bar=None,
+                guide: np.ndarray | None = None, log: dict | None = None) -> list:
     """Follow `goals` with `ik`: approach the first from the reference posture, intermediate
-    goals where targets jump, a lost frame approached again from where the IK is."""
-    for g in approach_goals(model, q_ref, goals[0]):  # from the reference posture to frame 0
-        ik.solve(g, max_iter=APPROACH_ITER)
-    ik.solve(goals[0], max_iter=opts.max_iter_first)
+    goals where targets jump, a lost frame approached again from where the IK is.
+
+    `opts.drive == "predictive"`: each frame starts from a predicted posture, the last one moved
+    by the motion of `guide` (T, nq: postures of an earlier pass over the same goals) between the
+    two frames, or without a guide by the last frame's velocity (constant-velocity prediction);
+    the IK's steps take what the prediction missed, with no intermediate goals (`PREDICT_*`).
+    With a guide the first frame starts at the guide's first posture (no approach from standing).
+    "stepwise": every frame reached from the last through intermediate goals at most
+    `BETWEEN_MOVE_M` apart, each solved to convergence (the reference path; 4–10× the steps).
+    `log`, when given, receives "steps": the IK steps taken (approach included)."""
+    predictive = opts.drive == "predictive"
+    taken = [0]
+
+    def solve(goal, **kw):
+        st = ik.solve(goal, **kw)
+        taken[0] += st.iterations
+        return st
+
+    if guide is not None and not predictive:
+        raise ValueError("a guide pass is only used by the predictive drive")
+    if guide is not None and len(guide) != len(goals):
+        raise ValueError(f"guide has {len(guide)} postures for {len(goals)} goals")
+    if guide is not None:
+        ik.update(guide[0])
+    else:
+        n, it = (PREDICT_APPROACH_STEPS, PREDICT_APPROACH_ITER) if predictive else (APPROACH_STEPS, APPROACH_ITER)
+        for g in approach_goals(model, q_ref, goals[0], n):  # from the reference posture to frame 0
+            solve(g, max_iter=it)
+    solve(goals[0], max_iter=opts.max_iter_first)
     states = []
     for k, g in enumerate(goals):
-        if k:
+        if k and predictive:
+            moved = _predicted(model, ik, states, guide, k)
+            if moved is not None:
+                ik.update(moved)
+        elif k:
             for h in between_goals(goals[k - 1], g):
-                ik.solve(h, max_iter=BETWEEN_ITER)
-        st = ik.solve(g)
+                solve(h, max_iter=BETWEEN_ITER)
+        st = solve(g)
         if st.pelvis_error > RECOVER_M or st.toe_drift > RECOVER_M:
             # lost (a target out of reach): approach the goal again from where the IK is
             n = int(min(APPROACH_STEPS, math.ceil(max(st.pelvis_error, st.toe_drift) / BETWEEN_MOVE_M)))
             for h in approach_goals(model, ik.q, g, n):
-                ik.solve(h, max_iter=BETWEEN_ITER)
-            st = ik.solve(g)
+                solve(h, max_iter=BETWEEN_ITER)
+            st = solve(g)
         states.append(st)
         if bar:
             bar(k)
+    if log is not None:
+        log["steps"] = taken[0]
     return states
+
+
+def _predicted(model: Model, ik, states: list, guide: np.ndarray | None, k: int) -> np.ndarray | None:
+    """Posture to start frame k from (see `track_goals`), joints clipped to the IK's ranges;
+    None when there is nothing to predict from (frame 1 without a guide)."""
+    q = ik.q
+    if guide is not None:
+        d = model.difference(guide[k], guide[k - 1])
+    elif len(states) >= 2:
+        d = model.difference(states[-1].q, states[-2].q)
+    else:
+        return None
+    out = model.integrate(q, d)
+    j = slice(model.nq_root, None)
+    out[j] = np.clip(out[j], ik.lower[model.n_root:], ik.upper[model.n_root:])
+    return out if np.isfinite(out).all() else None
 
 
 APPROACH_STEPS = 40  # goals from the reference posture to the first frame
@@ -649,19 +732,32 @@ BETWEEN_TURN_RAD = 0.05  # gets intermediate goals
 BETWEEN_ITER = 10
 IK_JOINT_LIMITS = True  # the model's joint ranges stay on (without them the running clip tracks, with absurd ankles)
 RECOVER_M = 0.02  # a frame left this far off its targets is approached again from the current posture
+# Predictive drive (`track_goals`): the prediction leaves a few mm per frame at 60 Hz (a swing
+# foot's acceleration × dt²) and more where a foot lands or leaves; the IK takes that in steps of
+# up to PREDICT_STEP_M per position target (its trust region; the nonlinear check still halves a
+# step that breaks the hard levels), without intermediate goals. The first frame is approached
+# from standing in PREDICT_APPROACH_STEPS goals of PREDICT_APPROACH_ITER steps (waypoints, not
+# postures to converge on), then solved to convergence.
+PREDICT_STEP_M = 0.05
+PREDICT_APPROACH_STEPS = 10
+PREDICT_APPROACH_ITER = 3
 
 
-def make_ik(model: Model, criterion: str, q_ref: np.ndarray, dynamic: bool):
+def make_ik(model: Model, criterion: str, q_ref: np.ndarray, dynamic: bool, drive: str = "predictive"):
     """The IK for a clip. `dynamic`: timed input, balance by the dynamics (`balance="dynamic"`),
-    not by the COM over the support polygon (single support and flight have no static balance)."""
+    not by the COM over the support polygon (single support and flight have no static balance).
+    `drive` (see `track_goals`): "predictive" allows position steps of `PREDICT_STEP_M`."""
     from muscleik.ik import IK, IKConfig
 
+    if drive not in DRIVES:
+        raise ValueError(f"drive={drive!r}: choose one of {', '.join(DRIVES)}")
+    step = {"max_pelvis_step": PREDICT_STEP_M} if drive == "predictive" else {}
     if not dynamic:
-        return IK(model, IKConfig(criterion=criterion), q0=q_ref)
+        return IK(model, IKConfig(criterion=criterion, **step), q0=q_ref)
     # Loaded heels may lift within a step: in gait the static contact forces the IK computes are
     # not the ones the motion has (those come from the dynamics afterwards).
     return IK(model, IKConfig(criterion=criterion, joint_limits=IK_JOINT_LIMITS, contact_complementarity=False,
-                              balance="dynamic"), q0=q_ref)
+                              balance="dynamic", **step), q0=q_ref)
 
 
 def _lerp_pose(p0, R0, p1, R1, u: float):
