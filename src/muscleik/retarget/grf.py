@@ -12,6 +12,12 @@ frame.
 Stance from plates: a foot is in stance while a plate whose vertical force exceeds the threshold
 (20 N by default, the usual gait-lab value) has its centre of pressure nearer to that foot than
 to the other one.
+
+Plates as known loads (`plate_loads`): each plate's force, centre of pressure and free moment,
+filtered like the kinematics and scaled by model mass / subject mass, is applied to the heel bone
+of the foot it touches; the statics then has no contact unknowns for that foot, and the root
+residual is what the plates and the motion disagree on (OpenSim's static optimisation with
+external loads works the same way).
 """
 
 from __future__ import annotations
