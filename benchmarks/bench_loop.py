@@ -5,9 +5,12 @@ on this side). The published run has the muscle IK (`muscleik.ik.make_loop_solve
 process (`muscleik.solver_process.SolverProcess`), so a tick is: input, post the targets to the
 solver and pick up its newest postures, interpolation, rig mapping, safety, sync write, sync
 read, CSV recording — the IK step is not in it. Beside the tick: the solver's achieved rate and
-step time, and the command latency (targets posted → command sent). A shorter run with the IK
-stepped inside the tick, in the same bench, is the baseline (`in_tick`). The tick asks for a
-real-time slot (`scheduling` says whether it got one). When the IK is not importable a fixed
+step time, and the command latency (targets posted → command sent); the state read is
+requested at the end of a tick and collected at the start of the next (`LoopOptions.overlap_read`;
+`bus_read_ms` is how long that collect took, i.e. how long a tick waited for the bus). A
+shorter run of the loop as it was — the IK stepped inside the tick, write then read — in the
+same bench is the baseline (`in_tick`). The tick asks for a real-time slot (`scheduling` says
+whether it got one). When the IK is not importable a fixed
 posture stands in and the result says so (`solver`).
 """
 
@@ -26,8 +29,10 @@ from muscleik.solver_process import SolverProcess
 from muscleik.targets import SolveResult, Targets
 
 IN_TICK_S = 8.0  # length of the same-run baseline with the IK inside the tick
-TICK_CONTAINS = ("input read, targets posted to the solver process and its newest postures read (no IK step), "
-                 "interpolation, rig mapping, safety filter, sync write, sync read of 12 servos, CSV row")
+TICK_CONTAINS = ("parse of the previous tick's sync read (12 servos; requested at the end of that tick, so its "
+                 "round trip overlaps the wait between ticks: a late reply is waited for here), input read, "
+                 "targets posted to the solver process and its newest postures read (no IK step), interpolation, "
+                 "rig mapping, safety filter, sync write, sync read request, CSV row of the previous tick")
 
 
 class _FixedPosture:
@@ -62,7 +67,7 @@ def _run(rate_hz: float, duration_s: float, in_process: bool) -> tuple[dict, str
     with tempfile.TemporaryDirectory() as tmp, start_twin("dynamixel", specs, []) as twin:
         bus = create_bus("dynamixel", specs, **{**rig.bus.params, **twin.bus_params})
         opts = LoopOptions(rate_hz=rate_hz, duration_s=duration_s, record=Path(tmp) / "bench.csv",
-                           startup_speed=1.0, handle_signals=False, realtime=True)
+                           startup_speed=1.0, handle_signals=False, realtime=True, overlap_read=not in_process)
         stats = ControlLoop(rig, bus, solver, open_input("trajectory:squat"), opts).run()
     return stats, solver_name, len(specs)
 
@@ -76,12 +81,13 @@ def _bench(rate_hz: float, duration_s: float) -> dict:
         "rate_hz": stats["rate_hz"], "target_rate_hz": rate_hz, "overruns": stats["overruns"],
         "tick_contains": TICK_CONTAINS, "scheduling": stats.get("scheduling"),
         "ik_ms_median": stats["ik_ms"]["median"], "ik_ms_p99": stats["ik_ms"]["p99"],
-        "solver_rate_hz": sol.get("rate_hz"), "solver_step_ms": sol.get("step_ms"),
+        "bus_read_ms": stats.get("bus_read_ms"), "solver_rate_hz": sol.get("rate_hz"), "solver_step_ms": sol.get("step_ms"),
         "command_latency_ms": sol.get("latency_ms"), "solver_stalls": sol.get("stalls"),
         "solver": solver_name, "servos": servos,
         "bus": "dynamixel (emulated servos on a pty)", "duration_s": duration_s, "unit": "ms",
         "in_tick": {"median": base["tick_ms"]["median"], "p99": base["tick_ms"]["p99"], "rate_hz": base["rate_hz"],
                     "overruns": base["overruns"], "ik_ms_median": base["ik_ms"]["median"],
+                    "bus_read_ms": base.get("bus_read_ms"),
                     "command_latency_ms": base["solver"]["latency_ms"], "duration_s": IN_TICK_S,
                     "faults": base["faults"]},
         "p99_ratio_to_in_tick": t["p99"] / base["tick_ms"]["p99"] if base["tick_ms"]["p99"] > 0 else None,

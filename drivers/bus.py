@@ -176,6 +176,18 @@ class Bus(abc.ABC):
     @abc.abstractmethod
     def read_state(self) -> ActuatorState: ...
 
+    def request_state(self) -> None:
+        """Send the request of a state read and return without waiting for the replies; the
+        next `collect_state` takes them. Lets a loop overlap the bus round trip with its wait
+        for the next tick. A driver that cannot split the transaction reads in `collect_state`."""
+        self._state_requested = True
+
+    def collect_state(self) -> ActuatorState:
+        """The state read `request_state` started (its errors are raised here), or a whole
+        `read_state` when nothing was requested."""
+        self._state_requested = False
+        return self.read_state()
+
     def clamp(self, positions: Mapping[int, float] | np.ndarray) -> np.ndarray:
         """Positions as an array ordered like `ids`, NaN refused, clamped to the spec limits."""
         if isinstance(positions, Mapping):

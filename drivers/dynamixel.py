@@ -148,6 +148,7 @@ class DynamixelBus(Bus):
         self._torque_on = False
         self._prev_handlers: dict[int, object] = {}
         self._fast = False
+        self._requested = False  # a state read request sent, its replies not yet collected
 
     # ------------------------------------------------------------------ errors
     def _check(self, aid: int | None, result: int, error: int, what: str, alert_ok: bool = False) -> None:
@@ -415,6 +416,7 @@ class DynamixelBus(Bus):
     def disable_torque(self) -> list[int]:
         """Torque off every servo (sync write, then checked per servo); returns unreachable IDs."""
         port = self._require_open()
+        self._abandon_request()
         self._torque_on = False
         self._goal_synced = False
         port.is_using = False
@@ -464,9 +466,36 @@ class DynamixelBus(Bus):
         after a failed group read), or `HardwareFault` when a servo reports a hardware error
         (the state read is attached as `.state`), unless `raise_on_hardware_error` is False.
         """
+        self.request_state()
+        return self.collect_state()
+
+    def request_state(self) -> None:
+        """Send the (fast) sync read request of the state; `collect_state` takes the replies."""
         port = self._require_open()
+        self._abandon_request()
+        result = self._gsr.fastSyncReadTxPacket() if self._fast else self._gsr.txPacket()
+        if result != COMM_SUCCESS:
+            port.is_using = False
+            raise BusError(f"sync read request: {self._ph.getTxRxResult(result)} ({result})")
+        self._requested = True
+
+    def _abandon_request(self) -> None:
+        """Drop a requested state read nobody collected (its replies may still be arriving)."""
+        if self._requested and self._port is not None:
+            self._requested = False
+            self._port.is_using = False
+            self._settle(0.003)
+            self._port.clearPort()
+
+    def collect_state(self) -> ActuatorState:
+        """The replies to `request_state` (a whole read when nothing was requested); the
+        errors and hardware faults of `read_state` are raised here."""
+        port = self._require_open()
+        if not self._requested:
+            self.request_state()
+        self._requested = False
         try:
-            result = self._gsr.fastSyncRead() if self._fast else self._gsr.txRxPacket()
+            result = self._gsr.fastSyncReadRxPacket() if self._fast else self._gsr.rxPacket()
         except (IndexError, ValueError, KeyError):
             # The SDK's fast-sync-read parser indexes into the reply as laid out for the IDs it
             # asked for: a packet of another shape (CRC valid, e.g. a status from a wrong ID)

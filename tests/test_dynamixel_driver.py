@@ -103,6 +103,32 @@ def test_plain_and_fast_sync_read_agree(twin):
             assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
+@pytest.mark.parametrize("fast", [True, False], ids=["fast-sync-read", "sync-read"])
+def test_requested_then_collected_state_is_the_state_after_the_write(twin, fast):
+    # The split read (request at the end of a tick, collect at the start of the next) gives
+    # what a whole read gives; an abandoned request leaves nothing behind for the next read.
+    with open_bus(twin, fast_sync_read=fast) as bus:
+        bus.configure()
+        bus.sync_goal_to_present()
+        bus.enable_torque()
+        goal = np.array([0.3, -0.2, 0.1, 0.0])
+        bus.write_positions(goal)
+        assert wait_until(lambda: np.allclose(bus.read_state().position, goal, atol=2e-3))
+        bus.request_state()
+        time.sleep(0.01)  # the replies arrive while "the tick waits"
+        split = bus.collect_state()
+        whole = bus.read_state()
+        np.testing.assert_allclose(split.position, goal, atol=2e-3)
+        for name in ("position", "error", "temperature", "voltage"):
+            assert np.array_equal(getattr(split, name), getattr(whole, name)), name
+        bus.request_state()  # never collected
+        twin.set_value(2, "present_temperature", 55)  # so that a stale reply would show
+        assert bus.read_state().temperature[1] == 55
+        bus.request_state()
+        assert bus.disable_torque() == []  # the torque-off exchanges are not confused by it
+        assert bus.collect_state().position.shape == (4,)  # nothing pending: a whole read
+
+
 def test_torque_refused_until_goal_synced(twin):
     with open_bus(twin) as bus:
         with pytest.raises(TorqueStateError):

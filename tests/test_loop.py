@@ -254,7 +254,7 @@ def test_input_estop_disables_torque():
 
 
 # ----------------------------------------------------------------------------- simulated buses
-def _sim_run(rig, faults=(), duration=None, tmp_path=None, traj=None):
+def _sim_run(rig, faults=(), duration=None, tmp_path=None, traj=None, overlap=False):
     from muscleik.sim import FaultSpec, start_twin
 
     specs = rig.actuator_specs()
@@ -264,7 +264,7 @@ def _sim_run(rig, faults=(), duration=None, tmp_path=None, traj=None):
         bus = create_bus(rig.bus.driver, specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
         stats = ControlLoop(rig, bus, FakeSolver(rig.human_joints), TrajectorySource(traj or quick_squat()),
                             LoopOptions(duration_s=duration, record=rec, startup_speed=0.5,
-                                        on_origin=twin.set_origin)).run()
+                                        on_origin=twin.set_origin, overlap_read=overlap)).run()
         torque_after = _twin_torque(rig, twin)
     return stats, torque_after, rec
 
@@ -276,9 +276,10 @@ def _twin_torque(rig, twin) -> dict[int, bool]:
     return {i: bool(twin.nodes[i].motor_mode) for i in rig.ids}
 
 
-@pytest.mark.parametrize("rig", [DXL, CAN], ids=["dynamixel", "can"])
-def test_sim_squat_follows(rig, tmp_path):
-    stats, torque, rec = _sim_run(rig, tmp_path=tmp_path)
+@pytest.mark.parametrize("rig,overlap", [(DXL, False), (CAN, False), (DXL, True), (CAN, True)],
+                         ids=["dynamixel", "can", "dynamixel-overlap-read", "can-overlap-read"])
+def test_sim_squat_follows(rig, overlap, tmp_path):
+    stats, torque, rec = _sim_run(rig, tmp_path=tmp_path, overlap=overlap)
     assert stats["faults"] == [], stats["faults"]
     assert stats["stop_reason"] == "input finished"
     assert stats["torque_off_at_exit"] and not any(torque.values())
@@ -301,10 +302,14 @@ SIM_FAULTS = [
 ]
 
 
-@pytest.mark.parametrize("rig,fault", SIM_FAULTS, ids=[f"{r.bus.driver}-{f.split(':')[0]}" for r, f in SIM_FAULTS])
-def test_sim_fault_ends_torque_off_with_actuator_named(rig, fault, tmp_path):
+SIM_FAULT_CASES = [(r, f, False) for r, f in SIM_FAULTS] + [(r, f, True) for r, f in SIM_FAULTS if r is DXL]
+
+
+@pytest.mark.parametrize("rig,fault,overlap", SIM_FAULT_CASES,
+                         ids=[f"{r.bus.driver}-{f.split(':')[0]}{'-overlap-read' if o else ''}" for r, f, o in SIM_FAULT_CASES])
+def test_sim_fault_ends_torque_off_with_actuator_named(rig, fault, overlap, tmp_path):
     fid = int(fault.split("id=")[1].split(":")[0])
-    stats, torque, rec = _sim_run(rig, [fault], duration=3.0, tmp_path=tmp_path)
+    stats, torque, rec = _sim_run(rig, [fault], duration=3.0, tmp_path=tmp_path, overlap=overlap)
     assert stats["stop_reason"] == "fault"
     assert stats["faults"] and stats["faults"][0]["actuator_id"] == fid, stats["faults"]
     # every actuator that still answers is torque-off; the failed one at most holds
@@ -575,6 +580,42 @@ def test_fault_injected_at_t_appears_at_t_in_summary_and_recording(rig, fault, t
     assert n_before - 1 <= f["tick"] <= n_before, (f, n_before)  # at most one tick late
     spacing = max(period, float(np.diff(t).max()))
     assert t[-1] < f["time_s"] and at - spacing <= f["time_s"] <= at + spacing, (f, at, spacing)
+
+
+@pytest.mark.parametrize("fault", ["no-reply:id=3:at=1.2", "hw-error:id=4:at=0.9"], ids=["no-reply", "hw-error"])
+def test_overlapped_read_reports_a_fault_one_tick_later_and_records_up_to_the_last_good_read(fault, tmp_path):
+    """With the state read overlapped, the read sent by the tick running at t is collected by
+    the next tick: detection is at most two ticks after the injection (one more than without),
+    and every recorded row has its own state (the row of the failing read is not written)."""
+    at = float(fault.rsplit("at=", 1)[1])
+    stats, _, rec = _sim_run(DXL, [fault], duration=3.0, tmp_path=tmp_path, overlap=True)
+    period = 1.0 / stats["target_rate_hz"]
+    f = stats["faults"][0]
+    assert f["actuator_id"] == int(fault.split("id=")[1].split(":")[0]), stats["faults"]
+    _, rows = read_record(rec)
+    t = np.array([float(r[0]) for r in rows])
+    n_before = int(np.sum(t < at))
+    assert f["tick"] == len(rows) + 1  # the row whose read failed is the one not recorded
+    assert n_before <= f["tick"] <= n_before + 1, (f, n_before)
+    spacing = max(period, float(np.diff(t).max()))
+    assert t[-1] < f["time_s"] and at - spacing <= f["time_s"] <= at + 2 * spacing, (f, at, spacing)
+
+
+def test_overlapped_read_pairs_each_row_with_the_state_after_its_own_command(tmp_path):
+    # The fake bus reaches each goal at once: the state read after tick k's write holds tick
+    # k's command. A row paired with the next tick's state (or the previous) would differ.
+    bus = FakeBus(DXL.actuator_specs())
+    rec = tmp_path / "r.csv"
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), TrajectorySource(quick_squat()),
+                        LoopOptions(rate_hz=200, record=rec, startup_speed=1.0, overlap_read=True)).run()
+    assert stats["stop_reason"] == "input finished" and stats["faults"] == []
+    header, rows = read_record(rec)
+    assert len(rows) == stats["ticks"] == len(bus.writes)  # the last tick's read collected too
+    cmd = np.array([[float(r[header.index(f"{j.name}.act_cmd")]) for j in DXL.joints] for r in rows])
+    pos = np.array([[float(r[header.index(f"{j.name}.act_pos")]) for j in DXL.joints] for r in rows])
+    assert np.abs(np.diff(cmd[:, 3])).max() > 1e-3  # the knee moves from row to row
+    np.testing.assert_allclose(pos, cmd, atol=1e-5)
+    np.testing.assert_allclose(cmd, np.array(bus.writes), atol=1e-5)
 
 
 # ----------------------------------------------------------------------------- hostile input and CLI errors

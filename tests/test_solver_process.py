@@ -92,25 +92,35 @@ def test_commands_follow_the_targets_in_order_and_never_ahead_of_them(tmp_path, 
 
 
 def test_solver_stall_holds_names_the_fault_and_tracking_resumes(tmp_path):
-    stats, bus, rec = _run(_process(stall_at=80, stall_s=0.5), 2.5, tmp_path)
+    solver = _process(stall_at=80, stall_s=0.6)
+    solver.stall_after_s = 0.15
+    stats, bus, rec = _run(solver, 2.5, tmp_path)
     stalls = [f for f in stats["faults"] if f["kind"] == "solver-stall"]
-    assert len(stalls) == 1 and "no posture from the solver" in stalls[0]["message"], stats["faults"]
+    # the induced one first (a loaded machine may starve the child into more, each named too)
+    assert stalls and "no posture from the solver" in stalls[0]["message"], stats["faults"]
+    assert all(f["kind"] == "solver-stall" for f in stats["faults"]), stats["faults"]
     assert stats["stop_reason"] == "duration" and stats["torque_off_at_exit"]
     header, rows = read_record(rec)
     mode = [r[1] for r in rows]
     knee = _column(rows, header, "r_knee.cmd")
-    hold = [k for k, m in enumerate(mode) if m == "hold"]
-    assert hold, stats["modes"]
-    # holding means the command does not move
-    assert np.ptp(knee[hold[0] - 1 : hold[-1] + 1]) == 0.0
-    # the stall is flagged about stall_after_s after the solver went quiet, during the hold
     t = _column(rows, header, "t_s")
-    assert t[hold[0]] - 1.0 / RATE <= stalls[0]["time_s"] <= t[hold[-1]] + 1.0 / RATE
+    at = int(np.searchsorted(t, stalls[0]["time_s"] - 1e-9))
+    assert mode[at] == "hold", mode[at - 3 : at + 3]
+    first = at
+    while first > 0 and mode[first - 1] == "hold":
+        first -= 1
+    last = at
+    while last + 1 < len(mode) and mode[last + 1] == "hold":
+        last += 1
+    # the hold lasts the stall (0.6 s) minus the watchdog's 0.15 s, give or take a few ticks
+    assert 0.25 <= t[last] - t[first] <= 0.8, (t[first], t[last])
+    # holding means the command does not move
+    assert np.ptp(knee[first - 1 : last + 1]) == 0.0
     # afterwards the solver answers again and the knee tracks on, in order
-    after = [k for k in range(hold[-1] + 1, len(mode)) if mode[k] == "track"]
-    assert len(after) > 50 and knee[after[-1]] > knee[hold[-1]]
+    after = [k for k in range(last + 1, len(mode)) if mode[k] == "track"]
+    assert len(after) > 50 and knee[after[-1]] > knee[last]
     assert np.all(np.diff(knee[after]) >= -1e-12)
-    assert stats["solver"]["stalls"] == 1 and "park" not in stats["modes"]
+    assert stats["solver"]["stalls"] == len(stalls) and "park" not in stats["modes"]
 
 
 def test_dead_solver_holds_parks_and_stops_with_torque_off(tmp_path):

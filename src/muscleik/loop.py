@@ -84,6 +84,11 @@ class LoopOptions:
     # Ask the OS for a real-time (SCHED_FIFO) slot for the ticking thread while it runs, where
     # it is allowed (root or CAP_SYS_NICE); the result is in the statistics ("scheduling").
     realtime: bool = False
+    # Send each tick's state read request after its goal write and collect the replies at the
+    # start of the next tick, so the bus round trip overlaps the wait between ticks. The row,
+    # tracking error and view of a tick are then completed one tick later, and a read that
+    # fails is reported by the tick after the one that sent it.
+    overlap_read: bool = False
 
 
 class Recorder:
@@ -402,10 +407,41 @@ class ControlLoop:
         last_fresh: float | None = None
         track_t0: float | None = None
         row = np.empty(3 + 8 * n)
-        state_ids: tuple[int, ...] | None = None
-        idx = None
         modes = stats["modes"]
         solver_dead_at: float | None = None
+        overlap = opts.overlap_read
+        pending = None  # the tick whose state read is outstanding (overlap_read)
+        read_ms: list[float] = []
+        cols = {"state_ids": None, "idx": None}
+
+        def finish(ctx, state) -> None:
+            """The tick `ctx` with its measured `state`: tracking error, recording, view."""
+            t_tick, mode, targets, desired, command, cmd_act, tracking = ctx
+            if state.ids != cols["state_ids"]:
+                cols["state_ids"] = state.ids
+                cols["idx"] = np.array([state.ids.index(i) for i in rig.ids])
+            idx = cols["idx"]
+            act_pos = np.asarray(state.position, float)[idx]
+            q = rig.from_actuators(act_pos)
+            if tracking:
+                err = float(np.max(np.abs(command - q)))
+                if err > stats["max_tracking_error_rad"]:
+                    stats["max_tracking_error_rad"] = err
+            if recorder is not None:
+                row[0:3] = targets.pelvis_offset if targets is not None else (math.nan,) * 3
+                ik = desired if desired is not None else np.full(n, math.nan)
+                vel = rig.actuator_velocities_to_joint(np.asarray(state.velocity, float)[idx])
+                block = np.stack([ik, command, cmd_act, q, act_pos, vel,
+                                  np.asarray(state.effort, float)[idx], np.asarray(state.error, float)[idx]], axis=1)
+                row[3:] = block.reshape(-1)
+                recorder.write([f"{t_tick - loop_t0:.6f}", mode], row)
+            if opts.on_tick is not None:
+                try:
+                    opts.on_tick(desired, q, targets)
+                except Exception:
+                    opts.on_tick = None
+                    stats["view_errors"] = stats.get("view_errors", 0) + 1
+
         loop_t0 = time.monotonic()
         self.origin = loop_t0
         if opts.on_origin is not None:
@@ -427,6 +463,17 @@ class ControlLoop:
                                        f"{opts.startup_timeout_s} s")
             if self._stop_reason is not None:
                 break  # torque goes off in run()'s finally
+            if pending is not None:  # the previous tick's state read (overlap_read)
+                ctx, pending = pending, None
+                try:
+                    r0 = time.monotonic()
+                    state = self.bus.collect_state()
+                    read_ms.append((time.monotonic() - r0) * 1e3)
+                except BusError as e:
+                    self._stop_reason = "fault"
+                    self._fault(e.kind, e.message, e.actuator_id)
+                    break
+                finish(ctx, state)
             # ------------------------------------------------ input + IK
             targets = None
             desired = None
@@ -473,44 +520,28 @@ class ControlLoop:
                 break
             # ------------------------------------------------ bus
             cmd_act = rig.to_actuators(out.command)
+            ctx = (now, out.mode, targets, desired, out.command, cmd_act, not starting)
             try:
                 self.bus.write_positions(cmd_act[self._to_bus])
-                state = self.bus.read_state()
+                if overlap:
+                    self.bus.request_state()  # collected at the start of the next tick
+                    pending = ctx
+                else:
+                    r0 = time.monotonic()
+                    state = self.bus.read_state()
+                    read_ms.append((time.monotonic() - r0) * 1e3)
             except BusError as e:
                 self._stop_reason = "fault"
                 self._fault(e.kind, e.message, e.actuator_id)
                 break
-            if state.ids != state_ids:
-                state_ids = state.ids
-                idx = np.array([state.ids.index(i) for i in rig.ids])
-            act_pos = np.asarray(state.position, float)[idx]
-            q = rig.from_actuators(act_pos)
-            if not starting:
-                err = float(np.max(np.abs(out.command - q)))
-                if err > stats["max_tracking_error_rad"]:
-                    stats["max_tracking_error_rad"] = err
+            if not overlap:
+                finish(ctx, state)
             if starting and not self.safety.starting:
                 starting = False
                 track_t0 = now
                 restart = getattr(self.source, "restart", None)
                 if restart:
                     restart()
-            # ------------------------------------------------ record
-            if recorder is not None:
-                p = targets.pelvis_offset if targets is not None else (math.nan,) * 3
-                row[0:3] = p
-                ik = desired if desired is not None else np.full(n, math.nan)
-                vel = rig.actuator_velocities_to_joint(np.asarray(state.velocity, float)[idx])
-                block = np.stack([ik, out.command, cmd_act, q, act_pos, vel,
-                                  np.asarray(state.effort, float)[idx], np.asarray(state.error, float)[idx]], axis=1)
-                row[3:] = block.reshape(-1)
-                recorder.write([f"{now - loop_t0:.6f}", out.mode], row)
-            if opts.on_tick is not None:
-                try:
-                    opts.on_tick(desired, q, targets)
-                except Exception:
-                    opts.on_tick = None
-                    stats["view_errors"] = stats.get("view_errors", 0) + 1
             stats["ticks"] += 1
             # ------------------------------------------------ timing
             done = time.monotonic()
@@ -521,6 +552,14 @@ class ControlLoop:
                 next_t = done  # do not try to catch up with a burst of ticks
             else:
                 time.sleep(next_t - done)
+        if pending is not None:  # the last tick's state read, still outstanding
+            ctx, pending = pending, None
+            try:
+                finish(ctx, self.bus.collect_state())
+            except BusError as e:
+                self._stop_reason = self._stop_reason or "fault"
+                self._fault(e.kind, e.message, e.actuator_id)
+        stats["bus_read_ms"] = _percentiles(read_ms)
         stats["tracking_started_s"] = None if track_t0 is None else round(track_t0 - loop_t0, 4)
         return time.monotonic() - loop_t0
 

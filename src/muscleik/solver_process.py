@@ -59,7 +59,12 @@ _FEET = ("left", "right")
 # seq, target seq, target posted at, produced at, step ms, failed; then the joints (rig order)
 _HEAD = struct.Struct("<IIddd?")
 
-STALL_AFTER_S = 0.05  # no posture for this long while targets are posted: a stall
+STALL_AFTER_S = 0.1  # no posture for this long while targets are posted: a stall (as stale input)
+# Added to the solver process's nice value. It computes all the time; the servo tick (real-time
+# where allowed) and the kernel work behind the serial port (tty buffers are pushed by ordinary
+# kernel worker threads) must win a contended core. 10: a 500 Hz run on 12 emulated servos under
+# load had tick p99 1.6 ms at nice 10 vs 2.0 ms at nice 0, with the same solver rate (≈ 187 Hz).
+SOLVER_NICE = 10
 START_TIMEOUT_S = 300.0  # model loading (and a first path fit) on a loaded machine
 STOP_TIMEOUT_S = 5.0
 
@@ -133,12 +138,12 @@ class FeedOutput:
 class SolverProcess:
     """A `PostureSolver` built by `factory` in a child process; see the module docstring.
 
-    `stall_after_s`: watchdog threshold; `nice`: added to the child's nice value (≥ 0), so that
-    the servo tick and the bus come first when the cores are short.
+    `stall_after_s`: watchdog threshold; `nice`: added to the child's nice value (≥ 0, see
+    SOLVER_NICE), so that the servo tick and the bus come first when the cores are short.
     """
 
     def __init__(self, factory: Callable[[], PostureSolver], *, stall_after_s: float = STALL_AFTER_S,
-                 nice: int = 0, start_timeout_s: float = START_TIMEOUT_S):
+                 nice: int = SOLVER_NICE, start_timeout_s: float = START_TIMEOUT_S):
         if not stall_after_s > 0:
             raise ValueError("stall_after_s must be > 0")
         self.factory = factory
