@@ -139,7 +139,9 @@ def test_map_naming_markers_the_clip_lacks(model):
     rep = check_map(MAP, clip)
     assert not rep["ok"] and "V.Sacral" in rep["missing"] and "R.Heel" in rep["used"] and "R.Knee" in rep["unused"]
     ok = check_map(MAP, read_clip(WALK))
-    assert ok["ok"] and not ok["missing"] and len(ok["used"]) == 11 and len(ok["unused"]) == 30
+    # 11 required markers and the 12 thigh and shank cluster markers the map uses when present
+    assert ok["ok"] and not ok["missing"] and len(ok["used"]) == 23 and len(ok["unused"]) == 18
+    assert ok["clusters"] == ["l", "r"] and "R.Thigh.Front" in ok["used"]
 
 
 def test_the_default_map_is_found_from_the_markers():
@@ -255,10 +257,37 @@ def test_real_walk_joint_angles_against_opensim(walk):
     reported; the shape must agree (figures in docs/retarget.md)."""
     s = walk.summary()
     for j in ("hip_flexion", "knee", "ankle"):
-        assert f"{j}_rmse_deg" in s and f"{j}_offset_deg" in s
-    assert s["hip_flexion_rmse_deg"] < 7.0 and s["ankle_rmse_deg"] < 7.0
-    assert s["knee_rmse_deg"] < 11.0  # the knee misses the 5° goal: see docs/retarget.md
+        assert s[f"{j}_rmse_deg"] < 5.0, j
     assert s["reference_frames"] == 151
+    # the offsets against this 2-D model's IK include the 2-D and 3-D OpenSim models' own
+    # difference (hip −4°, knee +3°; docs/retarget.md)
+    assert abs(s["knee_offset_deg"]) < 5.0 and abs(s["ankle_offset_deg"]) < 3.0 and abs(s["hip_flexion_offset_deg"]) < 8.0
+
+
+def test_real_walk_knee_near_extension_comes_from_the_clusters(walk, model):
+    """Without the thigh and shank clusters the knee follows the hip-to-ankle distance, which
+    near extension is too weak a measure (the stance knee then came out 10–15° too flexed, 8°
+    RMS against OpenSim): the clusters calibrated on the flexed frames bring it under 5°, for
+    a pelvis raised by about a centimetre."""
+    s = walk.summary()
+    kt = s["knee_targets"]
+    assert kt["r"]["source"] == "clusters" and kt["l"]["source"] == "clusters"
+    assert all(0.8 < kt[x]["gain"] < 1.2 and kt[x]["fit_rms_deg"] < 3.0 for x in ("r", "l"))
+    assert 0.005 < kt["pelvis_shift_rms_m"] < 0.02 and kt["pelvis_shift_max_m"] <= 0.03
+    without = prepare(read_clip(WALK), load_mapping(MAP), model, model.standing_posture(),
+                      RetargetOptions(grf=str(WALK_GRF), knee_clusters=False))
+    assert not without.knee and np.all(without.pelvis_shift == 0.0)
+    # the stance knee the targets imply is less flexed with the clusters (closer to OpenSim's)
+    from muscleik.retarget.core import leg_knee_table
+
+    ref = read_storage(WALK_IK)
+    t = walk.prepared.times
+    col = model.nq_root + model.index["knee_angle_r"] - model.n_root
+    ours = np.degrees(walk.q[:, col])
+    theirs = -np.interp(t, ref.time, ref.column("knee_angle_r"))
+    stance = walk.prepared.contact["r"]
+    assert abs(np.mean(ours[stance] - theirs[stance])) < 5.0
+    assert leg_knee_table(model, model.standing_posture(), "r")[1][0] > 0.8  # a straight MyoLeg leg
 
 
 def test_real_walk_outputs(walk, tmp_path):
@@ -399,3 +428,33 @@ def test_real_overground_walk_joint_angles_against_opensim(overground):
     assert s["reference_frames"] == 238
     for j in ("hip_flexion", "knee", "ankle"):
         assert s[f"{j}_rmse_deg"] < 5.0 and abs(s[f"{j}_offset_deg"]) < 5.0, j
+
+
+def test_cluster_knee_angle_against_a_known_rotation():
+    """Oracle: a shank cluster turned about a fixed knee axis of the thigh cluster by a known
+    angle (plus 2° about another axis, and the whole leg swinging): the cluster knee is that
+    angle up to an offset, gain 1."""
+    from scipy.spatial.transform import Rotation
+
+    from muscleik.retarget.core import leg_cluster_knee
+
+    t = np.linspace(0.0, 2.0, 200)
+    knee = np.radians(35.0 + 30.0 * np.sin(2 * np.pi * t))
+    axis = np.array([0.1, 0.95, 0.2]) / np.linalg.norm([0.1, 0.95, 0.2])
+    swing = Rotation.from_rotvec(np.outer(0.4 * np.sin(2 * np.pi * t + 0.3), [0.0, 1.0, 0.0])
+                                 + np.outer(0.1 * np.cos(2 * np.pi * t), [1.0, 0.0, 0.0]))
+    wobble = Rotation.from_rotvec(np.outer(np.radians(2.0) * np.sin(6 * np.pi * t), [1.0, 0.0, 0.0]))
+    shank_in_thigh = Rotation.from_rotvec(np.outer(knee, axis)) * wobble
+    thigh_local = np.array([[0.05, 0.0, -0.15], [0.08, 0.03, -0.25], [0.02, -0.06, -0.2]])
+    shank_local = np.array([[0.05, 0.0, -0.1], [0.07, 0.04, -0.2], [0.0, -0.05, -0.25]])
+    origin = np.outer(t, [1.2, 0.0, 0.0]) + [0.0, 0.0, 0.9]
+    pts = {}
+    for k, p in enumerate(thigh_local):
+        pts[f"T{k}"] = origin + swing.apply(p)
+    knee_c = origin + swing.apply([0.0, 0.0, -0.4])
+    for k, p in enumerate(shank_local):
+        pts[f"S{k}"] = knee_c + (swing * shank_in_thigh).apply(p)
+    c = leg_cluster_knee(pts, ["T0", "T1", "T2"], ["S0", "S1", "S2"])
+    g = np.polyfit(c, np.degrees(knee), 1)
+    assert abs(abs(g[0]) - 1.0) < 0.02
+    assert np.sqrt(np.mean((np.polyval(g, c) - np.degrees(knee)) ** 2)) < 0.5

@@ -3,7 +3,7 @@ description: >
   OpenSim's gait2392 / gait10dof tutorial marker set (R.ASIS, L.ASIS, V.Sacral, thigh and shank
   clusters, R.Heel, R.Midfoot.Sup, R.Midfoot.Lat, R.Toe.Tip, ...), as in the OpenSim example
   walks and Hamner's running trials. No knee or ankle markers: the knee follows from the pelvis
-  and foot poses. Lab axes as OpenSim writes them: y up, x the walking direction. Model points are
+  and foot poses, and near extension from the thigh and shank clusters where the clip has them. Lab axes as OpenSim writes them: y up, x the walking direction. Model points are
   the marker places of OpenSim's gait2392 scale marker set, on MyoLeg's bodies (which keep
   OpenSim's body axes: x forward, y up, z right), so the heel marker sits above and behind the
   heel bone as on the subject.
@@ -49,4 +49,9 @@ pairs:
 soft:
   calcn_l: {point: L.Heel, frame: foot_l}
   calcn_r: {point: R.Heel, frame: foot_r}
+# thigh and shank clusters (used when the clip has them): they see the knee's rotation, which the
+# hip-to-ankle distance cannot near extension
+clusters:
+  r: {thigh: [R.Thigh.Upper, R.Thigh.Front, R.Thigh.Rear], shank: [R.Shank.Upper, R.Shank.Front, R.Shank.Rear]}
+  l: {thigh: [L.Thigh.Upper, L.Thigh.Front, L.Thigh.Rear], shank: [L.Shank.Upper, L.Shank.Front, L.Shank.Rear]}
 legs: {r: R.Heel, l: L.Heel}   # scale by leg length (hip to ankle centre), not by pelvis or foot size

@@ -64,6 +64,7 @@ class RetargetOptions:
     dynamics: bool = True  # muscle forces from the clip's inverse dynamics (timed input)
     residual_force: float = 1.0  # N and N·m: root residuals priced like OpenSim's 1 N actuators
     reference: str | None = None  # OpenSim IK .mot of the same clip: joint-angle comparison
+    knee_clusters: bool = True  # the map's thigh and shank clusters set the knee near extension
     video: bool = True
     # "predictive": each frame starts from a predicted posture (see `track_goals`); "stepwise":
     # every frame reached from the last by small intermediate goals (slower; the reference path)
@@ -95,6 +96,8 @@ class Prepared:
     stance_source: str = "kinematic"
     belt_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s, model world
     plates: object = None  # ForcePlates at the clip's frames in the model world (overground frame)
+    knee: dict = field(default_factory=dict)  # knee targets from the clusters (see `leg_knee_targets`)
+    pelvis_shift: np.ndarray | None = None  # (T, 3) m: the pelvis targets minus the markers' (knee targets)
 
     @property
     def flight(self) -> np.ndarray:
@@ -137,7 +140,7 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
     q_ref = model.standing_posture() if q_ref is None else q_ref
     A = mapping.axes_matrix()
     need = mapping.required()
-    pts = {n: clip.points[n] @ A.T for n in need}
+    pts = {n: clip.points[n] @ A.T for n in need + mapping.optional() if n in clip.points}
     rots = {j: A @ R @ A.T for j, R in clip.rotations.items()}
     held = np.any([clip.held.get(n, np.zeros(clip.n_frames, bool)) for n in need], axis=0)
     filled = np.any([clip.filled.get(n, np.zeros(clip.n_frames, bool)) for n in need], axis=0)
@@ -227,16 +230,24 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
         return Oc + Rc @ t, Rc @ U, Rc
 
     pelvis_pos, pelvis_mat, _ = transfer(mapping.pelvis, "pelvis")
+    pelvis_markers = pelvis_pos.copy()
+    shift = {side: np.zeros((clip.n_frames, 3)) for side in SIDES}
+    knee = {}
+    with_clusters = mapping.clusters_in(clip) if opts.fit and opts.knee_clusters else {}
+    if with_clusters:
+        pelvis_pos, shift, knee = leg_knee_targets(model, q_ref, mapping, P, pelvis_pos, pelvis_mat, stance.contact,
+                                                   clip.rate, with_clusters)
     toes, frames_c = {}, {"pelvis": None}
     for side in SIDES:
         pos, mat, Rc = transfer(mapping.feet[side].frame, f"toes_{side}")
+        pos = pos + shift[side]
         mat = toes_on_floor(model, side, pos, mat, q_ref)
         # the IK keeps every foot point above the floor and the toes pose exact: a foot target
         # that would put a contact point of the toes or of the heel bone (carried on the same
         # foot frame) below z = 0 is raised, or the step is infeasible
         low = np.full(len(pos), np.inf)
-        for body, (bp, bm) in ((f"toes_{side}", (pos, mat)),
-                               (f"calcn_{side}", transfer(mapping.feet[side].frame, f"calcn_{side}")[:2])):
+        cp, cm, _ = transfer(mapping.feet[side].frame, f"calcn_{side}")
+        for body, (bp, bm) in ((f"toes_{side}", (pos, mat)), (f"calcn_{side}", (cp + shift[side], cm))):
             bid = model.m.body(body).id
             local = np.array([c.local for c in model.contacts if c.body == bid])
             if len(local):
@@ -258,10 +269,10 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
                     Rc = Rc @ fix
                 _, Rm_ = build_frames(spec, L, {j: np.eye(3) for j in rots}, up)
             off = Rm_.T @ (st.body_pos[sp.body] - L[sp.point])
-            soft[sp.body] = P[sp.point] + Rc @ off
+            soft[sp.body] = P[sp.point] + Rc @ off + (shift[sp.frame[-1]] if sp.frame.startswith("foot_") else 0.0)
 
     return Prepared(clip, mapping, clip.times, pelvis_pos, pelvis_mat, toes, soft, P, stance.contact, held, filled,
-                    clip.units, s, ratios, stance.source, stance.belt_velocity, plates)
+                    clip.units, s, ratios, stance.source, stance.belt_velocity, plates, knee, pelvis_pos - pelvis_markers)
 
 
 # The clip's most extended leg (heel strike in walking, knee nearly straight) is made this
@@ -349,6 +360,142 @@ def leg_scale(model: Model, q_ref: np.ndarray, mapping: Mapping, pts: dict, good
     except ValueError:
         raise MocapError(f"{mapping.source}: legs: no scale in 0.2–5 makes the clip's legs the model's length "
                          "(check the foot and pelvis markers and the clip's units)") from None
+
+
+KNEE_CALIBRATE_DEG = (30.0, 180.0)  # frames whose hip-to-ankle distance says this much knee flexion calibrate the clusters
+KNEE_NEAR_EXTENSION_DEG = 30.0  # clusters used for a leg whose stance knee (median, by the distance) is below this
+# (measured with the plates' stance: the gait2392 walk 22° and 25°, Hamner's run 41° and 41°)
+KNEE_STANCE_ONLY = True
+KNEE_STANCE_SMOOTH_S = 0.1
+KNEE_BLEND_DEG = (20.0, 40.0)  # the clusters' knee below the first, the distance's above the second, blended between
+KNEE_CLUSTER_FIT_DEG = 5.0  # the clusters' knee is used only if it fits those frames this well (RMS)
+KNEE_MIN_DEG = 2.0  # knee target floor: MyoLeg's knee stops at 0°, a hard foot target needs a margin
+
+
+def _cluster_frames(pts: dict, names) -> np.ndarray:
+    """(T, 3, 3) rotations of a marker cluster: x first→second marker, z normal to the first three."""
+    a, b, c = (pts[n] for n in names[:3])
+    x = b - a
+    x = x / np.linalg.norm(x, axis=1, keepdims=True)
+    z = np.cross(x, c - a)
+    z = z / np.linalg.norm(z, axis=1, keepdims=True)
+    return np.stack([x, np.cross(z, x), z], axis=2)
+
+
+def leg_cluster_knee(pts: dict, thigh, shank) -> np.ndarray:
+    """(T,) knee rotation (deg, up to a gain and offset) from thigh and shank clusters: the
+    shank-in-thigh rotation, relative to its mean, about its principal axis (the knee's flexion
+    axis: walking moves the knee about it far more than about the others)."""
+    from scipy.spatial.transform import Rotation
+
+    rel = Rotation.from_matrix(np.einsum("tji,tjk->tik", _cluster_frames(pts, thigh), _cluster_frames(pts, shank)))
+    rv = (rel.mean().inv() * rel).as_rotvec()
+    axis = np.linalg.svd(rv - rv.mean(axis=0), full_matrices=False)[2][0]
+    return np.degrees(rv @ axis)
+
+
+def leg_knee_table(model: Model, q_ref: np.ndarray, side: str) -> tuple[np.ndarray, np.ndarray]:
+    """Knee angles (rad, 0–120°) and the model's hip-centre-to-ankle-centre distance at each
+    (m; the knee's coupled translations included, every other joint at zero)."""
+    th = np.radians(np.linspace(0.0, 120.0, 481))
+    d = np.empty(len(th))
+    zero = {n: 0.0 for n in model.joint_names}
+    for k, t in enumerate(th):
+        q = model.posture_from_angles({**zero, f"knee_angle_{side}": float(t)}, root=q_ref[: model.nq_root])
+        st = model.evaluate(q, bodies=(f"femur_{side}", f"talus_{side}"))
+        d[k] = np.linalg.norm(st.body_pos[f"femur_{side}"] - st.body_pos[f"talus_{side}"])
+    return th, d
+
+
+def leg_knee_targets(model: Model, q_ref: np.ndarray, mapping: Mapping, P: dict, pelvis_pos: np.ndarray,
+                     pelvis_mat: np.ndarray, contact: dict, rate: float, clusters: dict):
+    """Knee targets near extension from the thigh and shank clusters.
+
+    With the pelvis and foot poses fixed the knee angle follows from the hip-to-ankle distance,
+    and near extension that distance hardly changes with the angle: 5 mm of it is about 8° of
+    knee there (measured on the gait2392 walk: OpenSim's own hip and ankle centres move 3–6 mm
+    within the pelvis and foot marker frames, so no constant hip or ankle centre fixes it). The
+    clusters see the knee's rotation directly. Per side, the shank-in-thigh rotation about its
+    principal axis (`leg_cluster_knee`) is calibrated (gain and offset) on the frames whose
+    distance says the knee is well flexed (> 30°, where the distance is a good measure), and
+    used in stance where the knee is near extension (below 20°; the distance's angle above 40°
+    and in swing, blended in between and over 0.1 s at contact changes). A leg whose stance knee
+    is flexed 30° or more (running) keeps the distance: the clusters, moving on the soft tissue
+    at impact, made the run's knee worse. Clusters that do not follow the knee (gain outside
+    0.7–1.4 or a fit worse than 5°, e.g. markers in a line) are not used. The targets then get
+    that knee: the pelvis is raised (vertically, by the mean over the feet in stance, low-pass
+    filtered at 6 Hz like the dynamics, at most 3 cm) and each foot moved along its leg by what
+    remains. Returns (pelvis positions, per-side foot shifts (T, 3), report)."""
+    from scipy.signal import butter, filtfilt
+
+    up = np.array([0.0, 0.0, 1.0])
+    L0 = model_landmarks(model, q_ref, mapping)
+    st = model.evaluate(q_ref, bodies=("pelvis", "femur_r", "femur_l", "talus_r", "talus_l"))
+    T = len(pelvis_pos)
+    hip, ank, dcur, dstar, report = {}, {}, {}, {}, {}
+    for s in SIDES:
+        h = st.body_mat["pelvis"].T @ (st.body_pos[f"femur_{s}"] - st.body_pos["pelvis"])
+        hip[s] = pelvis_pos + np.einsum("tij,j->ti", pelvis_mat, h)
+        spec = mapping.feet[s].frame
+        Ofm, Rfm = build_frames(spec, L0, None, up)
+        Of, Rf = build_frames(spec, P, None, up)
+        ank[s] = Of + np.einsum("tij,j->ti", Rf, Rfm.T @ (st.body_pos[f"talus_{s}"] - Ofm))
+        dcur[s] = np.linalg.norm(hip[s] - ank[s], axis=1)
+        th, d = leg_knee_table(model, q_ref, s)
+        theta_d = np.degrees(np.interp(-dcur[s], -d, th))  # d falls with the angle
+        dstar[s] = dcur[s]
+        if s not in clusters:
+            continue
+        c = leg_cluster_knee(P, *clusters[s])
+        w = (theta_d > KNEE_CALIBRATE_DEG[0]) & (theta_d < KNEE_CALIBRATE_DEG[1])
+        med = float(np.median(theta_d[contact[s]])) if contact[s].any() else float("nan")
+        rep = {"source": "distance", "calibration_frames": int(w.sum()), "stance_knee_median_deg": med}
+        report[s] = rep
+        if w.sum() < 10 or not med < KNEE_NEAR_EXTENSION_DEG:
+            continue  # a stance knee flexed well past extension (running): the distance measures it well
+        g = np.polyfit(c[w], theta_d[w], 1)
+        fit = float(np.sqrt(np.mean((np.polyval(g, c[w]) - theta_d[w]) ** 2)))
+        rep.update(gain=float(g[0]), fit_rms_deg=fit)
+        if not (0.7 < abs(g[0]) < 1.4 and fit < KNEE_CLUSTER_FIT_DEG):
+            continue  # clusters that do not follow the knee (e.g. markers in a line): keep the distance
+        b0, b1 = KNEE_BLEND_DEG
+        blend = np.clip((theta_d - b0) / (b1 - b0), 0.0, 1.0)
+        if KNEE_STANCE_ONLY:
+            n = max(1, int(round(KNEE_STANCE_SMOOTH_S * rate)))
+            on = np.convolve(np.pad(contact[s].astype(float), n // 2, mode="edge"), np.ones(n) / n, mode="valid")[:T]
+            blend = np.maximum(blend, 1.0 - on)
+        target = np.maximum(blend * theta_d + (1.0 - blend) * np.polyval(g, c), KNEE_MIN_DEG)
+        dstar[s] = np.interp(np.radians(target), th, d)
+        rep["source"] = "clusters"
+        rep["knee_change_rms_deg"] = float(np.sqrt(np.mean((target - theta_d) ** 2)))
+    # the pelvis rises by what the feet in stance ask (first order: along the leg's vertical part)
+    ask = np.full((T, 2), np.nan)
+    for j, s in enumerate(SIDES):
+        uz = (hip[s] - ank[s])[:, 2] / np.maximum(dcur[s], 1e-9)
+        ask[contact[s], j] = ((dstar[s] - dcur[s]) / np.maximum(uz, 0.5))[contact[s]]
+    has = np.isfinite(ask).any(axis=1)
+    dz = np.zeros(T)
+    if has.any():
+        dz = np.interp(np.arange(T), np.flatnonzero(has), np.nanmean(ask[has], axis=1))
+        if T > 12:
+            b, a = butter(2, min(6.0 / (0.5 * rate), 0.99))
+            dz = filtfilt(b, a, dz)
+        dz = np.clip(dz, -KNEE_PELVIS_SHIFT_MAX_M, KNEE_PELVIS_SHIFT_MAX_M)
+    pelvis_new = pelvis_pos + np.outer(dz, up)
+    shift = {}
+    for s in SIDES:
+        hn = hip[s] + np.outer(dz, up)
+        v = ank[s] - hn
+        shift[s] = hn + v * (dstar[s] / np.linalg.norm(v, axis=1))[:, None] - ank[s]
+        if s in report:
+            report[s]["foot_shift_rms_m"] = float(np.sqrt(np.mean(np.sum(shift[s] ** 2, axis=1))))
+    if report:
+        report["pelvis_shift_rms_m"] = float(np.sqrt(np.mean(dz**2)))
+        report["pelvis_shift_max_m"] = float(np.abs(dz).max())
+    return pelvis_new, shift, report
+
+
+KNEE_PELVIS_SHIFT_MAX_M = 0.03
 
 
 def _stance(clip, mapping, P, L, opts, A, s, c_from, H, c_to):
@@ -517,6 +664,8 @@ class RetargetResult:
                 out["reserve_peak_nm"] = {j: float(v) for j, v in zip(joints, peak) if v > 0}
             if d.residual_retried is not None:
                 out["residual_retried_frames"] = int(d.residual_retried.sum())
+        if p.knee:
+            out["knee_targets"] = p.knee
         implied = knee_vs_markers(self.model, p, self.q, self.q_ref)
         if implied:
             out.update(implied)
@@ -937,7 +1086,13 @@ def compare_reference(model: Model, prep: Prepared, q: np.ndarray, path: str | P
     if inside.sum() < 3:
         raise MocapError(f"{path}: reference covers {ref.time[0]:.3f}–{ref.time[-1]:.3f} s, the clip "
                          f"{t[0]:.3f}–{t[-1]:.3f} s: no common frames")
-    k = 1.0 if ref.in_degrees else math.degrees(1.0)
+    degrees = ref.in_degrees
+    if "indegrees" not in ref.header:
+        # a SIMM-style header (no inDegrees line, e.g. gait2392's subject01_walk1_ik.mot) holds
+        # degrees in practice: taken as degrees when a leg angle leaves ±2π (radians cannot)
+        cols = [c for c in ref.columns if c.startswith(REFERENCE_JOINTS)]
+        degrees = bool(cols) and max(float(np.nanmax(np.abs(ref.column(c)))) for c in cols) > 2 * math.pi
+    k = 1.0 if degrees else math.degrees(1.0)
     out = {}
     for joint in REFERENCE_JOINTS:
         diffs = []
@@ -972,7 +1127,8 @@ def implied_knee_angles(model: Model, prep: Prepared, q_ref: np.ndarray) -> dict
     out = {}
     for s in SIDES:
         h = st.body_mat["pelvis"].T @ (st.body_pos[f"femur_{s}"] - st.body_pos["pelvis"])
-        hip = prep.pelvis_pos + np.einsum("tij,j->ti", prep.pelvis_mat, h)
+        pelvis = prep.pelvis_pos if prep.pelvis_shift is None else prep.pelvis_pos - prep.pelvis_shift  # the markers'
+        hip = pelvis + np.einsum("tij,j->ti", prep.pelvis_mat, h)
         knee, ankle = prep.points[mp.knees[s]], prep.points[mp.ankles[s]]
         u, v = hip - knee, ankle - knee
         c = np.sum(u * v, axis=1) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))

@@ -18,6 +18,8 @@ A map is YAML (shipped ones in ``configs/retarget/``)::
     legs: {r: RHEE, l: LHEE}       # optional: scale by leg length, hip centre to these markers
     pairs: [[LASI, RASI], ...]     # left/right pairs checked for swapped labels
     soft: {calcn_l: {point: LHEE, frame: foot_l}}   # soft IK targets of body origins
+    clusters: {r: {thigh: [A, B, C], shank: [D, E, F]}, l: ...}   # optional: thigh and shank
+                                   # marker clusters, the knee angle near extension (see `prepare`)
 
 A frame may instead be ``{origin: [Hips], rotation: Hips}`` (skeletons): its rotation is the
 joint's world rotation, whose rest pose is taken as the model's reference posture.
@@ -95,6 +97,7 @@ class Mapping:
     pairs: tuple[tuple[str, str], ...] = ()
     soft: tuple[SoftSpec, ...] = ()
     source: str = "<map>"
+    clusters: dict = field(default_factory=dict)  # side -> (thigh names, shank names); optional markers
 
     def required(self) -> list[str]:
         """Clip names the retargeting needs (in a stable order)."""
@@ -104,6 +107,15 @@ class Mapping:
         names |= set(self.knees.values()) | set(self.ankles.values())
         names |= {a for s in self.segments for a in s} | {s.point for s in self.soft} | set(self.legs.values())
         return sorted(names)
+
+    def optional(self) -> list[str]:
+        """Clip names the map uses when the clip has them (the clusters), not required."""
+        return sorted({n for th, sh in self.clusters.values() for n in th + sh} - set(self.required()))
+
+    def clusters_in(self, clip: Clip) -> dict:
+        """The sides whose thigh and shank clusters the clip has in full, with valid samples."""
+        ok = lambda n: n in clip.points and np.isfinite(clip.points[n]).any()  # noqa: E731
+        return {s: c for s, c in self.clusters.items() if all(ok(n) for n in c[0] + c[1])}
 
     def axes_matrix(self) -> np.ndarray:
         """A: clip axes -> model world axes (x forward, y left, z up)."""
@@ -202,7 +214,7 @@ def parse_mapping(d: Any, src: str = "<map>") -> Mapping:
     if not isinstance(d, dict):
         raise _fail(src, "", "expected a mapping at the top level")
     known = {"name", "description", "kind", "axes", "landmarks", "pelvis", "feet", "knees", "ankles",
-             "segments", "legs", "pairs", "soft"}
+             "segments", "legs", "pairs", "soft", "clusters"}
     extra = set(d) - known
     if extra:
         raise _fail(src, sorted(extra)[0], "unknown key")
@@ -248,8 +260,20 @@ def parse_mapping(d: Any, src: str = "<map>") -> Mapping:
         if fr not in ("pelvis", "foot_r", "foot_l", "world"):
             raise _fail(src, f"soft.{body}.frame", f"expected pelvis, foot_r, foot_l or world, got {fr!r}")
         soft.append(SoftSpec(str(body), str(sd["point"]), fr))
+    clusters = {}
+    cd = d.get("clusters") or {}
+    if not isinstance(cd, dict) or set(cd) - set(SIDES):
+        raise _fail(src, "clusters", "expected {r: {thigh: [...], shank: [...]}, l: ...}")
+    for side, c in cd.items():
+        if not isinstance(c, dict) or set(c) != {"thigh", "shank"}:
+            raise _fail(src, f"clusters.{side}", "expected {thigh: [three or more markers], shank: [...]}")
+        th, sh = _names(c["thigh"], src, f"clusters.{side}.thigh"), _names(c["shank"], src, f"clusters.{side}.shank")
+        if len(th) < 3 or len(sh) < 3:
+            raise _fail(src, f"clusters.{side}", "a cluster needs at least three markers")
+        clusters[side] = (th, sh)
     m = Mapping(str(d.get("name", Path(src).stem)), d["kind"], up, fwd, lms, pelvis, feet,
-                sided["knees"], sided["ankles"], pair_list("segments"), sided["legs"], pair_list("pairs"), tuple(soft), src)
+                sided["knees"], sided["ankles"], pair_list("segments"), sided["legs"], pair_list("pairs"), tuple(soft), src,
+                clusters)
     unmapped = [n for n in m.required() if n not in lms]
     if unmapped:
         raise _fail(src, "landmarks", f"no model point for {', '.join(unmapped)}")
@@ -298,9 +322,10 @@ def check_map(spec: str | Path, clip: Clip) -> dict:
     unused, and whether the map can retarget the clip (`ok`, else `problem`)."""
     m = load_mapping(spec)
     need = m.required()
-    used = [n for n in need if n in clip.points]
+    opt = [n for n in m.optional() if n in clip.points]
+    used = sorted([n for n in need if n in clip.points] + opt)
     missing = [n for n in need if n not in clip.points]
-    unused = sorted(n for n in clip.points if n not in need)
+    unused = sorted(n for n in clip.points if n not in need and n not in opt)
     empty = [n for n in used if not np.isfinite(clip.points[n]).any()]
     problem = ""
     try:
@@ -308,7 +333,8 @@ def check_map(spec: str | Path, clip: Clip) -> dict:
     except MocapError as e:
         problem = str(e)
     return {"map": m.name, "map_source": m.source, "clip": clip.source, "used": used, "missing": missing,
-            "unused": unused, "empty": empty, "ok": not problem, "problem": problem}
+            "unused": unused, "empty": empty, "clusters": sorted(m.clusters_in(clip)), "ok": not problem,
+            "problem": problem}
 
 
 # =========================================================================== frames
