@@ -458,3 +458,43 @@ def test_cluster_knee_angle_against_a_known_rotation():
     g = np.polyfit(c, np.degrees(knee), 1)
     assert abs(abs(g[0]) - 1.0) < 0.02
     assert np.sqrt(np.mean((np.polyval(g, c) - np.degrees(knee)) ** 2)) < 0.5
+
+
+def test_steps_off_the_plates_keep_their_kinematic_stance():
+    """Oracle: hand-made stance arrays. A kinematic step that no plate sees is a step off the
+    plates (kept); a step a plate sees keeps the plate's frames; blips shorter than 0.1 s and the
+    other foot are left alone."""
+    from muscleik.retarget.core import plates_miss_steps
+
+    rate = 100.0
+    kin = {"r": np.zeros(100, bool), "l": np.zeros(100, bool)}
+    kin["r"][5:40] = True   # step 1: on a plate (plate frames 8..37)
+    kin["r"][60:95] = True  # step 2: off the plates
+    kin["l"][45:49] = True  # a 40 ms blip
+    plates = {"r": np.zeros(100, bool), "l": np.zeros(100, bool)}
+    plates["r"][8:38] = True
+    got = {s: v.copy() for s, v in plates.items()}
+    assert plates_miss_steps(got, kin, rate) == 35
+    want = plates["r"].copy()
+    want[60:95] = True
+    np.testing.assert_array_equal(got["r"], want)
+    assert not got["l"].any()
+    # every step on a plate (treadmill, run): nothing changes
+    full = {s: kin[s].copy() for s in kin}
+    assert plates_miss_steps(full, kin, rate) == 0
+
+
+def test_real_overground_walk_stance_with_plates_under_some_steps(model):
+    """The overground walk's two plates are under three of its steps: the plates alone left the
+    left foot 31 % stance and 48 frames with no foot down; the steps off the plates keep the
+    kinematic stance."""
+    p = prepare(read_clip(RAJ), load_mapping("opensim_rajagopal"), model, model.standing_posture(),
+                RetargetOptions(grf=str(DATA / "rajagopal_walk_grf.mot")))
+    assert p.stance_source == "grf+kinematic"
+    assert 0.55 <= p.contact["r"].mean() <= 0.7 and 0.55 <= p.contact["l"].mean() <= 0.7
+    assert p.flight.sum() <= 5
+    # where a plate is loaded under a foot, that foot is in stance (the plates' frames are kept)
+    fz = [np.interp(p.times, read_storage(DATA / "rajagopal_walk_grf.mot").time,
+                    read_storage(DATA / "rajagopal_walk_grf.mot").column(f"ground_force_{s}_vy")) for s in ("r", "l")]
+    for s, f in zip(("r", "l"), fz):
+        assert np.all(p.contact[s][f > 100.0])

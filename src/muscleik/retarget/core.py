@@ -424,7 +424,8 @@ def leg_knee_targets(model: Model, q_ref: np.ndarray, mapping: Mapping, P: dict,
     at impact, made the run's knee worse. Clusters that do not follow the knee (gain outside
     0.7–1.4 or a fit worse than 5°, e.g. markers in a line) are not used. The targets then get
     that knee: the pelvis is raised (vertically, by the mean over the feet in stance, low-pass
-    filtered at 6 Hz like the dynamics, at most 3 cm) and each foot moved along its leg by what
+    filtered at 1 Hz, at most 3 cm: at 6 Hz the walk's vertical root residual with the plates'
+    forces as loads rose from 20 to 52 N) and each foot moved along its leg by what
     remains. Returns (pelvis positions, per-side foot shifts (T, 3), report)."""
     from scipy.signal import butter, filtfilt
 
@@ -477,8 +478,10 @@ def leg_knee_targets(model: Model, q_ref: np.ndarray, mapping: Mapping, P: dict,
     dz = np.zeros(T)
     if has.any():
         dz = np.interp(np.arange(T), np.flatnonzero(has), np.nanmean(ask[has], axis=1))
-        if T > 12:
-            b, a = butter(2, min(6.0 / (0.5 * rate), 0.99))
+        if KNEE_PELVIS_CUTOFF_HZ <= 0.0:
+            dz = np.full(T, float(np.mean(dz)))
+        elif T > 12:
+            b, a = butter(2, min(KNEE_PELVIS_CUTOFF_HZ / (0.5 * rate), 0.99))
             dz = filtfilt(b, a, dz)
         dz = np.clip(dz, -KNEE_PELVIS_SHIFT_MAX_M, KNEE_PELVIS_SHIFT_MAX_M)
     pelvis_new = pelvis_pos + np.outer(dz, up)
@@ -496,6 +499,7 @@ def leg_knee_targets(model: Model, q_ref: np.ndarray, mapping: Mapping, P: dict,
 
 
 KNEE_PELVIS_SHIFT_MAX_M = 0.03
+KNEE_PELVIS_CUTOFF_HZ = 1.0  # faster pelvis changes are vertical accelerations the plates do not show
 
 
 def _stance(clip, mapping, P, L, opts, A, s, c_from, H, c_to):
@@ -523,7 +527,31 @@ def _stance(clip, mapping, P, L, opts, A, s, c_from, H, c_to):
     plates = at.transformed(M, s, c_to - s * (c_from @ H.T))
     feet = {side: 0.5 * (P[mapping.feet[side].heel] + P[mapping.feet[side].toe]) for side in SIDES}
     contact = stance_from_plates(plates, feet, np.array([0.0, 0.0, 1.0]), opts.grf_threshold)
-    return Stance(contact, "grf", kin.belt_velocity), plates
+    added = plates_miss_steps(contact, kin.contact, clip.rate)
+    return Stance(contact, "grf+kinematic" if added else "grf", kin.belt_velocity), plates
+
+
+STEP_MIN_S = 0.1  # a kinematic stance shorter than this is not a step
+STEP_PLATE_TOL_S = 0.05  # a plate's stance within this of a kinematic step's ends belongs to it
+
+
+def plates_miss_steps(contact: dict, kin: dict, rate: float) -> int:
+    """Overground plates are under some steps only: a kinematic stance (a step of at least
+    0.1 s) that no plate sees for that foot, even in part, is a step off the plates and is kept
+    as stance (in place in `contact`). Steps a plate sees keep the plate's frames. Returns the
+    number of frames added. (On a treadmill or a run every step is on the plates: nothing is
+    added.)"""
+    added = 0
+    tol = int(round(STEP_PLATE_TOL_S * rate))
+    for s, k in kin.items():
+        c = contact[s]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], k.astype(np.int8), [0]])))
+        for a, b in zip(edges[::2], edges[1::2]):
+            if (b - a) / rate < STEP_MIN_S or c[max(0, a - tol):b + tol].any():
+                continue
+            added += int((~c[a:b]).sum())
+            c[a:b] = True
+    return added
 
 
 MTP_GRID = np.linspace(-0.5, 0.5, 41)  # rad: toes angles tried to keep a lifted heel's toes flat
