@@ -6,7 +6,9 @@ as a TRC file and read back, so the whole path (reader, map, scaling, goals, IK 
 The unit of `median`/`p99` is frames/s (p99 is the 1st percentile of per-frame rates, i.e. the
 slow tail); `min_norm_fps` is the same clip with the pseudo-inverse criterion. Retargeting runs in
 one process, with the default (predictive) drive; the walk entry also times the stepwise drive
-in the same run as its baseline. Imports are done before timing (a one-time cost, ≈ 0.4 s for
+in the same run as its baseline, and the predictive drive in two processes (`two_processes`:
+each IK pass split at a seam, the later half in a forked process; stated there, never in the
+headline). Imports are done before timing (a one-time cost, ≈ 0.4 s for
 scipy.signal, that a first retarget in a fresh process pays once).
 """
 
@@ -103,7 +105,7 @@ def _walk_clip() -> tuple[Path, Path]:
     return walk, grf
 
 
-def _walk_run(model, walk: Path, grf: Path, criterion: str, drive: str) -> dict:
+def _walk_run(model, walk: Path, grf: Path, criterion: str, drive: str, processes: int = 1) -> dict:
     from muscleik.retarget.core import Progress, RetargetOptions, retarget
     import muscleik.retarget.core as core
 
@@ -118,7 +120,7 @@ def _walk_run(model, walk: Path, grf: Path, criterion: str, drive: str) -> dict:
     try:
         t0 = time.perf_counter()
         res = retarget(walk, model, RetargetOptions(criterion=criterion, grf=str(grf), plot=False, video=False,
-                                                    drive=drive))
+                                                    drive=drive, processes=processes))
         wall = time.perf_counter() - t0
     finally:
         core.Progress = saved
@@ -129,14 +131,16 @@ def _walk_run(model, walk: Path, grf: Path, criterion: str, drive: str) -> dict:
             "pelvis_rmse_m": s["pelvis_rmse_m"], "foot_rmse_m": s["foot_rmse_m"],
             "statics_infeasible": s["statics_infeasible"], "residual_force_rms_n": s.get("residual_force_rms_n"),
             "residual_moment_rms_nm": s.get("residual_moment_rms_nm"), "ik_steps": s["ik_steps"],
-            "timings_s": s["timings_s"], "drive": drive}
+            "timings_s": s["timings_s"], "drive": drive, "processes": processes, "seams": s.get("seams"),
+            "q": res.q}
 
 
 def retarget_walk_fps() -> dict:
     """Frames/s retargeting a real walk with the muscle criterion (both IK passes: the
     minimum-norm pass for the demand and the muscle pass; the inverse dynamics and statics pass
     afterwards is timed separately as `dynamics_s`), min_norm in the same entry, and the stepwise
-    drive of the muscle criterion as the same-run baseline of the predictive default."""
+    drive of the muscle criterion as the same-run baseline of the predictive default; the headline
+    is one process, `two_processes` the same run with each pass split in two processes."""
     from muscleik.model import Model
 
     model = Model()
@@ -145,9 +149,16 @@ def retarget_walk_fps() -> dict:
     m = _walk_run(model, walk, grf, "muscle", "predictive")
     n = _walk_run(model, walk, grf, "min_norm", "predictive")
     st = _walk_run(model, walk, grf, "muscle", "stepwise")
+    two = _walk_run(model, walk, grf, "muscle", "predictive", processes=2)
+    two["max_joint_gap_to_one_process_rad"] = float(np.abs(two["q"] - m["q"]).max())
+    del two["median_fps"], two["p1_fps"]  # the later half's frames arrive at once: no per-frame rate
+    for r in (m, n, st, two):
+        del r["q"]
     return {"median": m["median_fps"], "p99": m["p1_fps"], "n": 151, "unit": "frames/s", "overall_fps": m["fps"],
             "criterion": "muscle", "min_norm_fps": n["fps"], "min_norm_median_fps": n["median_fps"],
             "min_norm_ratio": n["fps"] / max(m["fps"], 1e-9), "muscle": m, "min_norm": n, "target_fps": 200.0,
             "drive": "predictive", "processes": 1, "stepwise": st,
             "speedup_vs_stepwise": m["fps"] / max(st["fps"], 1e-9),
+            # the same clip with each IK pass split in two processes (both cores; stitched, seam-checked)
+            "two_processes": two, "two_process_fps": two["fps"],
             "clip": "OpenSim gait2392 example walk (treadmill), 151 frames at 60 Hz, opensim_gait2392 map, --grf"}

@@ -142,3 +142,46 @@ def test_guide_must_match_the_goals_and_the_drive(model, excerpt):
         track_goals(model, ik, q_ref, goals, RetargetOptions(), guide=guide)
     with pytest.raises(ValueError, match="predictive"):
         track_goals(model, ik, q_ref, goals, RetargetOptions(drive="stepwise"), guide=np.tile(q_ref, (5, 1)))
+
+
+# ------------------------------------------------------------------ two processes
+@pytest.fixture(scope="module")
+def parallel(model, excerpt):
+    return retarget(excerpt, model, RetargetOptions(criterion="muscle", grf=str(WALK_GRF), plot=False, video=False,
+                                                    processes=2))
+
+
+def test_two_processes_give_the_one_process_result(both, parallel, model):
+    """Each IK pass split in two processes (the later chunk forked, started at the guide or from
+    standing a few frames early) and stitched: the same postures and forces as one process,
+    to rounding; both seams reported and checked."""
+    one = both["predictive"][0]
+    assert np.abs(parallel.q - one.q).max() < 1e-6
+    np.testing.assert_allclose(parallel.dynamics.forces, one.dynamics.forces, rtol=1e-5, atol=1e-3)
+    s = parallel.summary()
+    assert s["processes"] == 2 and s["frames_not_ok"] == 0
+    seams = s["seams"]
+    assert set(seams) == {"first_pass", "final_pass"}
+    for name, seam in seams.items():
+        assert not seam["fell_back"] and seam["joint_gap_rad"] < 1e-6, name
+        assert 0 < seam["frame"] < EXCERPT - 1
+        assert seam["steps"][0] > 0 and seam["steps"][1] > 0
+    assert seams["first_pass"]["overlap"] > 0 and seams["final_pass"]["overlap"] == 0
+    # the work is shared: each process takes a part of the one-process pass's steps
+    for name in ("first_pass", "final_pass"):
+        assert max(seams[name]["steps"]) < 0.75 * one.ik_steps[name], name
+
+
+def test_a_seam_that_disagrees_falls_back_to_one_process(both, model, excerpt, monkeypatch):
+    import muscleik.retarget.core as core
+
+    monkeypatch.setattr(core, "SEAM_TOL_RAD", -1.0)  # every seam "disagrees"
+    r = retarget(excerpt, model, RetargetOptions(criterion="muscle", grf=str(WALK_GRF), plot=False, video=False,
+                                                 processes=2))
+    assert all(seam["fell_back"] for seam in r.seams.values())
+    np.testing.assert_array_equal(r.q, both["predictive"][0].q)
+
+
+def test_processes_option_is_checked():
+    with pytest.raises(ValueError, match="processes=3"):
+        RetargetOptions(processes=3)

@@ -49,6 +49,11 @@ def register(sub) -> None:
     p.add_argument("--scale", type=positive_float, default=None, help="clip length unit in metres (BVH default 0.01)")
     p.add_argument("--no-fit", action="store_true", help="do not scale the clip to the model's segment lengths")
     p.add_argument("--no-plot", action="store_true")
+    p.add_argument("--drive", choices=("predictive", "stepwise"), default="predictive",
+                   help="how the IK goes from frame to frame: from a predicted posture (default) or through small "
+                        "intermediate goals (slower, the reference)")
+    p.add_argument("--processes", type=int, choices=(1, 2), default=1,
+                   help="split each IK pass of a clip in two processes (both cores; checked at the seam)")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel processes for a folder")
     p.add_argument("--scheduler", default=None, metavar="ADDR", help="Dask scheduler address for a folder")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -62,7 +67,8 @@ def _options(args):
                            plot=not args.no_plot, model=args.model, grf=args.grf, grf_threshold=args.grf_threshold,
                            treadmill_speed=args.treadmill_speed, reference=args.reference, cutoff_hz=args.cutoff,
                            dynamics=not args.no_dynamics, video=not args.no_video, grf_loads=args.grf_as_loads,
-                           subject_mass=args.subject_mass, reserves=not args.no_reserves)
+                           subject_mass=args.subject_mass, reserves=not args.no_reserves, drive=args.drive,
+                           processes=args.processes)
 
 
 def cmd_check_map(args) -> int:

@@ -69,10 +69,14 @@ class RetargetOptions:
     # "predictive": each frame starts from a predicted posture (see `track_goals`); "stepwise":
     # every frame reached from the last by small intermediate goals (slower; the reference path)
     drive: str = "predictive"
+    # IK passes split in this many processes (1 or 2; see `track_parallel`): offline work on both cores
+    processes: int = 1
 
     def __post_init__(self):
         if self.drive not in DRIVES:
             raise ValueError(f"retarget option drive={self.drive!r}: choose one of {', '.join(DRIVES)}")
+        if self.processes not in (1, 2):
+            raise ValueError(f"retarget option processes={self.processes!r}: 1 or 2")
 
 
 @dataclass
@@ -641,6 +645,7 @@ class RetargetResult:
     reference: dict | None = None  # joint -> {"rmse_deg", "offset_deg", "raw_rmse_deg", "frames"}
     ik_steps: dict = field(default_factory=dict)  # IK steps per pass ("first_pass" only with a demand pass)
     timings: dict = field(default_factory=dict)  # seconds per stage (prepare, passes, demand, errors, dynamics)
+    seams: dict = field(default_factory=dict)  # per pass run in two processes: see `track_parallel`
 
     def summary(self) -> dict:
         p = self.prepared
@@ -662,6 +667,9 @@ class RetargetResult:
             "stance_fraction": {s: float(p.contact[s].mean()) for s in SIDES},
             "ik_steps": dict(self.ik_steps), "timings_s": dict(self.timings),
         }
+        if self.seams:
+            out["processes"] = 2
+            out["seams"] = {k: dict(v) for k, v in self.seams.items()}
         for k in ("knee", "ankle"):
             if f"{k}_r_m" in e:
                 out[f"{k}_rmse_m"] = rms(np.concatenate([e[f"{k}_r_m"], e[f"{k}_l_m"]]))
@@ -739,7 +747,7 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
     (`dynamic_statics`), with root residuals reported.
     """
     clock = time.perf_counter
-    timings, steps = {}, {}
+    timings, steps, seams = {}, {}, {}
     t = clock()
     if not isinstance(clip, Clip):
         clip = read_clip(clip, scale=opts.scale)
@@ -757,10 +765,9 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
         # motion: a minimum-norm pass gives it (the targets fix the posture up to the toes).
         from muscleik import dynamics as dyn
 
-        log = {}
-        first = track_goals(model, make_ik(model, "min_norm", q_ref, dynamic=True, drive=opts.drive), q_ref, goals,
-                            opts, log=log)
+        first, log = track_pass(model, "min_norm", q_ref, goals, opts)
         steps["first_pass"] = log["steps"]
+        seams["first_pass"] = log.get("seam")
         t = clock()
         timings["first_pass"] = t - t0
         q_first = np.array([st.q for st in first])
@@ -772,20 +779,19 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
         guide = q_first if opts.drive == "predictive" else None
     else:
         guide = None
-    ik = make_ik(model, opts.criterion, q_ref, dynamic=True, drive=opts.drive)  # a clip is timed input
     t = clock()
-    log = {}
-    states = track_goals(model, ik, q_ref, goals, opts, bar, guide=guide, log=log)
+    states, log = track_pass(model, opts.criterion, q_ref, goals, opts, bar, guide)  # a clip is timed input
     steps["final_pass"] = log["steps"]
+    seams["final_pass"] = log.get("seam")
     timings["final_pass"] = clock() - t
     solve_s = clock() - t0
     t = clock()
 
     T = len(states)
     q = np.array([s.q for s in states])
-    forces = np.array([s.statics.forces if s.statics is not None else np.full(len(model.muscle_names), np.nan)
+    forces = np.array([s.forces if s.forces is not None else np.full(len(model.muscle_names), np.nan)
                        for s in states])
-    feasible = np.array([bool(s.statics is not None and s.statics.feasible) for s in states])
+    feasible = np.array([s.feasible for s in states])
     err = {k: np.zeros(T) for k in ("pelvis_m", "pelvis_rad", "toes_r_m", "toes_l_m", "soft_m")}
     sided = {k: prep.mapping.knees if k == "knee" else prep.mapping.ankles for k in ("knee", "ankle")}
     for k in ("knee", "ankle"):
@@ -819,7 +825,8 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
         timings["dynamics"] = clock() - t
     reference = compare_reference(model, prep, q, opts.reference) if opts.reference else None
     return RetargetResult(prep, q, [s.status for s in states], forces, feasible, err, solve_s,
-                          opts.criterion, model, q_ref, dynres, reference, steps, timings)
+                          opts.criterion, model, q_ref, dynres, reference, steps, timings,
+                          {k: v for k, v in seams.items() if v is not None})
 
 
 # =========================================================================== IK driving
@@ -827,6 +834,109 @@ def _goal_takes_demand() -> bool:
     from muscleik.ik import Goal
 
     return "demand" in getattr(Goal, "__dataclass_fields__", {})
+
+
+@dataclass(frozen=True)
+class Tracked:
+    """What retargeting keeps of one frame's IK solve (light enough to come from another process)."""
+
+    q: np.ndarray
+    status: str
+    forces: np.ndarray | None  # (m,) N: the IK's own statics at the posture (None: not solved)
+    feasible: bool
+
+    @classmethod
+    def of(cls, st) -> "Tracked":
+        res = st.statics
+        return cls(np.asarray(st.q), st.status, None if res is None else np.asarray(res.forces),
+                   bool(res is not None and res.feasible))
+
+
+PARALLEL_MIN_FRAMES = 40  # shorter clips: one process (a second one would cost more than it saves)
+PARALLEL_OVERLAP = 8  # frames a later chunk without a guide starts before its seam (its approach forgotten)
+PARALLEL_APPROACH_FRAMES = 12  # that chunk's approach from standing costs about as many frames' steps
+SEAM_TOL_RAD = 2e-3  # rad: twice the IK's stopping step (CONVERGED_STEP); a seam further apart falls back
+
+
+def track_pass(model: Model, criterion: str, q_ref: np.ndarray, goals: list, opts: RetargetOptions, bar=None,
+               guide: np.ndarray | None = None) -> tuple[list, dict]:
+    """One IK pass over `goals` with a fresh IK of `criterion` (see `track_goals`), in one or two
+    processes (`opts.processes`, `track_parallel`). Returns ([Tracked] per frame, log: "steps",
+    and "seam" when split)."""
+    import multiprocessing as mp
+
+    # a daemonic process (a worker pool's) may not start one: there the pass runs here
+    if opts.processes > 1 and len(goals) >= PARALLEL_MIN_FRAMES and not mp.current_process().daemon:
+        return track_parallel(model, criterion, q_ref, goals, opts, bar, guide)
+    log = {}
+    states = track_goals(model, make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive), q_ref, goals, opts,
+                         bar, guide=guide, log=log)
+    return [Tracked.of(st) for st in states], log
+
+
+def track_parallel(model: Model, criterion: str, q_ref: np.ndarray, goals: list, opts: RetargetOptions, bar=None,
+                   guide: np.ndarray | None = None) -> tuple[list, dict]:
+    """The pass split at frame m (the middle, moved by half the child's extra work) into two processes (a
+    forked child: the model is not loaded again). This process tracks frames 0…m, the child
+    m…T−1: started at the guide's
+    posture of frame m (as the first frame is) or, without a guide, `PARALLEL_OVERLAP` frames
+    before m from standing (the approach). Frame m is solved by both: if their joint angles
+    differ by more than `SEAM_TOL_RAD` the whole pass is run again in this process, so the
+    result is never a stitch the sequential run would not give. log["seam"]: frame, the
+    difference there (rad), whether it fell back, steps and CPU seconds of both chunks (this
+    process's first; overlap included)."""
+    import multiprocessing as mp
+    import traceback
+
+    T = len(goals)
+    # the child's approach and overlap are extra work: the seam moves by half of it (equal chunks)
+    m = T // 2 if guide is not None else min(T - 2, (T + PARALLEL_OVERLAP + PARALLEL_APPROACH_FRAMES) // 2)
+    start = m if guide is not None else max(1, m - PARALLEL_OVERLAP)
+    sub = (lambda a, b: None) if guide is None else (lambda a, b: guide[a:b])
+    ctx = mp.get_context("fork")  # the child inherits the loaded model and the goals
+    recv, send = ctx.Pipe(duplex=False)
+
+    def child():
+        try:
+            log = {}
+            c0 = time.process_time()
+            ik = make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive)
+            states = track_goals(model, ik, q_ref, goals[start:], opts, guide=sub(start, T), log=log)
+            send.send(("ok", [Tracked.of(st) for st in states[m - start:]], (log["steps"], time.process_time() - c0)))
+        except BaseException:  # noqa: BLE001  (reported to the parent, which raises)
+            send.send(("error", traceback.format_exc(), (0, 0.0)))
+        finally:
+            send.close()
+
+    proc = ctx.Process(target=child, daemon=True)
+    proc.start()
+    send.close()
+    try:
+        log = {}
+        c0 = time.process_time()
+        head = track_goals(model, make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive), q_ref,
+                           goals[:m + 1], opts, bar, guide=sub(0, m + 1), log=log)
+        cpu = time.process_time() - c0
+        kind, tail, (tail_steps, tail_cpu) = recv.recv()
+    finally:
+        proc.join(timeout=60)
+        recv.close()
+    if kind != "ok":
+        raise RuntimeError(f"retargeting frames {start}–{T - 1} in a second process failed:\n{tail}")
+    j = slice(model.nq_root, None)
+    gap = float(np.abs(head[m].q[j] - tail[0].q[j]).max())
+    seam = {"frame": m, "joint_gap_rad": gap, "fell_back": gap > SEAM_TOL_RAD,
+            "steps": [log["steps"], tail_steps], "cpu_s": [cpu, tail_cpu], "overlap": m - start}
+    if seam["fell_back"]:
+        log = {}
+        states = track_goals(model, make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive), q_ref, goals,
+                             opts, guide=guide, log=log)
+        return [Tracked.of(st) for st in states], {"steps": log["steps"] + sum(seam["steps"]), "seam": seam}
+    if bar:
+        for k in range(m + 1, T):
+            bar(k)
+    out = [Tracked.of(st) for st in head[:m]] + tail
+    return out, {"steps": log["steps"] + tail_steps, "seam": seam}
 
 
 def track_goals(model: Model, ik, q_ref: np.ndarray, goals: list, opts: RetargetOptions, bar=None,
