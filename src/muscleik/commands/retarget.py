@@ -52,7 +52,7 @@ def register(sub) -> None:
     p.add_argument("--drive", choices=("predictive", "stepwise"), default="predictive",
                    help="how the IK goes from frame to frame: from a predicted posture (default) or through small "
                         "intermediate goals (slower, the reference)")
-    p.add_argument("--processes", type=int, choices=(1, 2), default=1,
+    p.add_argument("--processes", type=positive_int, choices=(1, 2), default=1,
                    help="split each IK pass of a clip in two processes (both cores; checked at the seam)")
     p.add_argument("--workers", type=positive_int, default=1, help="parallel processes for a folder")
     p.add_argument("--scheduler", default=None, metavar="ADDR", help="Dask scheduler address for a folder")
