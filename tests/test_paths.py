@@ -71,6 +71,22 @@ def test_moment_arms_are_minus_the_length_gradient_and_their_derivative_is_analy
     np.testing.assert_allclose(st.B, -dL.T, atol=1e-4 * np.abs(st.B).max())
     assert np.abs(H - dB).max() <= 1e-4 * np.abs(dB).max()
     assert np.abs(H).max() > 0.01  # curved paths: the check is not vacuous
+    # The per-muscle blocks and their contractions (what the statics uses) are the same Hessian.
+    Hm = fitted.length_hessians(q)
+    rng = np.random.default_rng(5)
+    w, v = rng.normal(size=len(st.length)), rng.normal(size=fitted.n)
+    np.testing.assert_allclose(Hm.dense(), H, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Hm.weighted(w), np.tensordot(w, dB, axes=1), rtol=0, atol=1e-4 * np.abs(dB).max() * np.abs(w).sum())
+    np.testing.assert_allclose(Hm.apply(v), dB @ v, rtol=0, atol=1e-4 * np.abs(dB).max() * np.abs(v).sum())
+
+
+@pytest.mark.skipif(paths.numba is None, reason="the compiled evaluation needs numba")
+def test_compiled_and_array_evaluations_of_the_fit_agree(fitted):
+    """Two implementations of the same polynomials (the array one is the fallback without numba)."""
+    for q in _random_postures(fitted, 5, seed=4):
+        th = fitted.theta(q)
+        for a, b in zip(fitted.path_fit.lengths(th, hessian=True), fitted.path_fit.lengths_numpy(th, hessian=True)):
+            assert np.abs(a - b).max() <= 1e-12 * max(1.0, np.abs(b).max())
 
 
 # ---------------------------------------------------------------------- cache

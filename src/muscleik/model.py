@@ -30,7 +30,7 @@ import numpy as np
 
 from muscleik.kinematics import KinematicDerivatives, KinematicTerms, dof_ancestry, point_dofs
 from muscleik.muscles import MuscleParams, force_bounds
-from muscleik.paths import PathFit
+from muscleik.paths import MuscleHessians, PathFit
 
 GRAVITY = 9.81
 DEFAULT_MODEL = "myolegs"
@@ -555,6 +555,13 @@ class Model:
         if self.path_fit is None or self._geometry != "fitted":
             raise ModelError("length_hessian needs geometry='fitted'")
         return self.path_fit.lengths(self.theta(q), hessian=True)[2]
+
+    def length_hessians(self, q: np.ndarray) -> "MuscleHessians":
+        """`length_hessian` kept per muscle over the coordinates it crosses, with the
+        contractions the statics needs (see `muscleik.paths.MuscleHessians`)."""
+        if self.path_fit is None or self._geometry != "fitted":
+            raise ModelError("length_hessian needs geometry='fitted'")
+        return self.path_fit.hessians(self.theta(q))
 
     def coupling(self, q: np.ndarray) -> np.ndarray:
         """G = ∂q_full/∂θ (nv × n) at q."""

@@ -31,6 +31,11 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+try:  # the compiled evaluation (a dependency); the numpy one below is its fallback and reference
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
+
 FORMAT_VERSION = 1
 CACHE_ENV = "MUSCLEIK_CACHE_DIR"  # overrides the user cache directory
 CROSS_TOL = 1e-5  # m: a moment arm above this at any sample means the muscle crosses the coordinate
@@ -104,6 +109,115 @@ def _basis(x: np.ndarray, E: np.ndarray):
         others = np.delete(G0, v, axis=2).prod(axis=2)
         grad[:, :, v] = G1[:, :, v] * others
     return phi, grad
+
+
+def _evaluate_groups(theta, coords, ncoords, centre, half, exps, nterms, coef, offsets, muscles, nmuscles,
+                     L, dL, H, hessian):
+    """L, ∂L/∂θ and (with `hessian`) ∂²L/∂θ² of every group's muscles at θ, written into L (m,),
+    dL (m, n) and H (m, Dmax, Dmax): each muscle's Hessian over its group's coordinates (in
+    `coords` order; the rest of H is left as it is). Per group: the value and derivatives ("patterns") of every term,
+    then coefficients × patterns. Compiled by numba: the same work as array operations is bound
+    by the overhead of some 70 small numpy calls (several times MuJoCo's own tendon pass), not
+    by arithmetic."""
+    G, Dmax = coords.shape
+    Tmax = exps.shape[1]
+    pmax = exps.max() + 1
+    pw = np.empty((Dmax, pmax + 1))
+    dpw = np.empty((Dmax, pmax + 1))
+    ddpw = np.empty((Dmax, pmax + 1))
+    Kmax = 1 + Dmax + Dmax * (Dmax + 1) // 2
+    buf = np.empty(Tmax * Kmax)
+    pv = np.empty(Dmax)
+    for g in range(G):
+        D = ncoords[g]
+        for s in range(D):
+            x = (theta[coords[g, s]] - centre[g, s]) / half[g, s]
+            pw[s, 0] = 1.0
+            dpw[s, 0] = 0.0
+            ddpw[s, 0] = 0.0
+            for e in range(1, pmax + 1):
+                pw[s, e] = pw[s, e - 1] * x
+                dpw[s, e] = e * pw[s, e - 1]
+                ddpw[s, e] = e * (e - 1) * pw[s, e - 2] if e >= 2 else 0.0
+        K = 1 + D + (D * (D + 1) // 2 if hessian else 0)
+        T = nterms[g]
+        M = nmuscles[g]
+        phi = buf[: T * K].reshape(T, K)
+        for k in range(T):
+            v = 1.0
+            for s in range(D):
+                pv[s] = pw[s, exps[g, k, s]]
+                v *= pv[s]
+            phi[k, 0] = v
+            for s in range(D):
+                d = dpw[s, exps[g, k, s]]
+                for r in range(D):
+                    if r != s:
+                        d *= pv[r]
+                phi[k, 1 + s] = d
+            if hessian:
+                j = 1 + D
+                for s in range(D):
+                    for t in range(s, D):
+                        if s == t:
+                            h = ddpw[s, exps[g, k, s]]
+                        else:
+                            h = dpw[s, exps[g, k, s]] * dpw[t, exps[g, k, t]]
+                        for r in range(D):
+                            if r != s and r != t:
+                                h *= pv[r]
+                        phi[k, j] = h
+                        j += 1
+        R = np.dot(coef[offsets[g]: offsets[g + 1]].reshape(M, T), phi)  # (M, K)
+        for i in range(M):
+            mu = muscles[g, i]
+            L[mu] = R[i, 0]
+            for s in range(D):
+                dL[mu, coords[g, s]] = R[i, 1 + s] / half[g, s]
+            if hessian:
+                j = 1 + D
+                for s in range(D):
+                    for t in range(s, D):
+                        h = R[i, j] / (half[g, s] * half[g, t])
+                        H[mu, s, t] = h
+                        H[mu, t, s] = h
+                        j += 1
+
+
+if numba is not None:
+    _evaluate_groups = numba.njit(cache=True)(_evaluate_groups)
+
+
+class MuscleHessians:
+    """∂²L_i/∂θ² of every muscle i, each kept as its block over the coordinates it crosses
+    (`blocks` (m, D, D) over `coords` (m, D), padded with the dummy coordinate n): the dense
+    (m, n, n) array is mostly zeros, and what the statics needs are its contractions."""
+
+    def __init__(self, blocks: np.ndarray, coords: np.ndarray, n: int):
+        self.blocks, self.coords, self.n = blocks, coords, n
+        m, D = coords.shape
+        self._flat = (coords[:, :, None] * (n + 1) + coords[:, None, :]).ravel()
+
+    def dense(self) -> np.ndarray:
+        """(m, n, n)."""
+        m, n = len(self.blocks), self.n
+        out = np.zeros((m, n + 1, n + 1))
+        out[np.arange(m)[:, None, None], self.coords[:, :, None], self.coords[:, None, :]] = self.blocks
+        return out[:, :n, :n]
+
+    def weighted(self, w: np.ndarray) -> np.ndarray:
+        """(n, n): Σ_i w_i ∂²L_i/∂θ²."""
+        n = self.n
+        out = np.bincount(self._flat, weights=(w[:, None, None] * self.blocks).ravel(), minlength=(n + 1) ** 2)
+        return out.reshape(n + 1, n + 1)[:n, :n]
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        """(m, n): row i is ∂²L_i/∂θ² · v."""
+        m, n = len(self.blocks), self.n
+        y = (self.blocks @ np.append(v, 0.0)[self.coords][:, :, None])[:, :, 0]  # (m, D)
+        out = np.zeros((m, n + 1))
+        out[np.arange(m)[:, None], self.coords] = y
+        return out[:, :n]
 
 
 @dataclass(frozen=True)
@@ -189,11 +303,54 @@ class PathFit:
                                t1_1=np.ascontiguousarray(t1[:, :, : 1 + D]),
                                powers=np.arange(p), k1=np.arange(1, p, dtype=float), k2=(np.arange(2, p) * np.arange(1, p - 1)).astype(float)))
         object.__setattr__(self, "_blocks", blocks)
+        T = np.array([len(_monomials(int(D), int(deg))) if D else 1 for D, deg in zip(dims, self.degree)])
+        M = (self.group_muscles < m).sum(axis=1)
+        flat = [self.coef[g, : M[g], : T[g]].ravel() for g in range(len(T))]  # each group's (M, T), packed
+        offsets = np.concatenate([[0], np.cumsum([len(c) for c in flat])])
+        D = self.group_coords.shape[1]
+        mc = np.full((m, D), n, np.int64)  # each muscle's coordinates, padded with n
+        for g in range(len(T)):
+            mc[self.group_muscles[g, : M[g]]] = self.group_coords[g]
+        object.__setattr__(self, "_muscle_coords", mc)
+        object.__setattr__(self, "_no_hessian", np.zeros((1, D, D)))
+        object.__setattr__(self, "_kernel_args", (
+            np.ascontiguousarray(self.group_coords, np.int64), np.ascontiguousarray(dims, np.int64),
+            np.ascontiguousarray(self.centre, float), np.ascontiguousarray(self.half, float),
+            np.ascontiguousarray(self.exponents, np.int64), np.ascontiguousarray(T, np.int64),
+            np.ascontiguousarray(np.concatenate(flat), float), np.ascontiguousarray(offsets, np.int64),
+            np.ascontiguousarray(self.group_muscles, np.int64), np.ascontiguousarray(M, np.int64)))
         object.__setattr__(self, "_sizes", (size_L, size_g, (m + 1) * (n + 1) * (n + 1)))
 
     def lengths(self, theta: np.ndarray, hessian: bool = False):
         """L (m,), ∂L/∂θ (m, n) and, with `hessian`, ∂²L/∂θ² (m, n, n) at θ (independent
         coordinates, root entries ignored). Metres, per rad (or per m for slides)."""
+        if numba is None:
+            return self.lengths_numpy(theta, hessian)
+        m, n = self.n_muscles, self.n
+        L = np.zeros(m)
+        dL = np.zeros((m, n))
+        if not hessian:
+            _evaluate_groups(np.asarray(theta, float), *self._kernel_args, L, dL, self._no_hessian, False)
+            return L, dL
+        H = np.zeros((m,) + self._no_hessian.shape[1:])
+        _evaluate_groups(np.asarray(theta, float), *self._kernel_args, L, dL, H, True)
+        return L, dL, MuscleHessians(H, self._muscle_coords, n).dense()
+
+    def hessians(self, theta: np.ndarray) -> "MuscleHessians":
+        """∂²L/∂θ² of every muscle at θ, each over the coordinates it crosses (see `MuscleHessians`)."""
+        m, n = self.n_muscles, self.n
+        H = np.zeros((m,) + self._no_hessian.shape[1:])
+        if numba is None:
+            dense = np.zeros((m, n + 1, n + 1))
+            dense[:, :n, :n] = self.lengths_numpy(theta, True)[2]
+            H = dense[np.arange(m)[:, None, None], self._muscle_coords[:, :, None], self._muscle_coords[:, None, :]]
+        else:
+            _evaluate_groups(np.asarray(theta, float), *self._kernel_args, np.zeros(m), np.zeros((m, n)), H, True)
+        return MuscleHessians(H, self._muscle_coords, n)
+
+    def lengths_numpy(self, theta: np.ndarray, hessian: bool = False):
+        """`lengths` as array operations (the evaluation where numba is not installed, and the
+        second implementation the tests compare the compiled one with)."""
         m, n = self.n_muscles, self.n
         th = np.append(np.asarray(theta, float), 0.0)
         sL, sg, sh = self._sizes

@@ -30,6 +30,7 @@ import numpy as np
 import scipy.linalg
 
 from muscleik.kinematics import KinematicTerms
+from muscleik.paths import MuscleHessians
 from muscleik.model import GRAVITY, SIDE_NAMES, SIDES, Model, State
 
 GROUND_MODELS = ("contact", "prescribed")
@@ -114,11 +115,16 @@ class ProblemDerivatives:
     db: np.ndarray  # (len(coords), rows)
     dbound: np.ndarray  # (len(coords), nx)
     dA_dense: np.ndarray | None = None  # (len(coords), rows, nx), or built from the factors:
-    length_hessian: np.ndarray | None = None  # (muscles, n, n) ∂²L/∂θ²: muscle block of dA[j] = −H[:, :, c]ᵀ
+    muscle_hessians: MuscleHessians | None = None  # ∂²L/∂θ² per muscle: muscle block of dA[j] = −H[:, :, c]ᵀ
     kinematics: KinematicTerms | None = None  # the contact Jacobians' derivatives, contracted on demand
     points: np.ndarray | None = None  # (k',) contact points with pyramid columns, in column order
     friction_basis: np.ndarray | None = None  # (3, 4) pyramid edges D
     _contact_dJ: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def length_hessian(self) -> np.ndarray:
+        """(muscles, n, n) ∂²L/∂θ², dense."""
+        return self.muscle_hessians.dense()
 
     @property
     def contact_dJ(self) -> np.ndarray:
@@ -134,7 +140,7 @@ class ProblemDerivatives:
         """(len(coords), rows, nx) ∂A/∂θ_c."""
         if self.dA_dense is None:
             nc, nr, nx = len(self.coords), len(self.b), len(self.x)
-            n, nm = self.length_hessian.shape[1], self.n_muscles
+            n, nm = self.muscle_hessians.n, self.n_muscles
             dA = np.zeros((nc, nr, nx))
             dA[:, :n, :nm] = -self.length_hessian[:, :, self.coords].transpose(2, 1, 0)
             k = len(self.points)
@@ -149,9 +155,9 @@ class ProblemDerivatives:
         v = self.x if v is None else v
         if self.dA_dense is not None:
             return self.dA_dense @ v
-        n, nm = self.length_hessian.shape[1], self.n_muscles
+        n, nm = self.muscle_hessians.n, self.n_muscles
         out = np.zeros((len(self.coords), len(self.b)))
-        Hv = (v[:nm] @ self.length_hessian.reshape(nm, n * n)).reshape(n, n)  # Σ_i v_i ∂²L_i
+        Hv = self.muscle_hessians.weighted(v[:nm])  # Σ_i v_i ∂²L_i
         k = len(self.points)
         if k:
             # Σ_p F_p·∂J_p/∂θ with the points' forces F = D β: the generalised force's stiffness
@@ -164,11 +170,11 @@ class ProblemDerivatives:
         """(len(coords), nx): νᵀ ∂A/∂θ_c for every coordinate (ν over the rows)."""
         if self.dA_dense is not None:
             return nu @ self.dA_dense
-        n, nm = self.length_hessian.shape[1], self.n_muscles
+        n, nm = self.muscle_hessians.n, self.n_muscles
         k = len(self.points)
         out = np.zeros((len(self.coords), len(self.x)))
         # Σ_a ν_a ∂²L_i/∂θ_a∂θ_c = (∂²L_i ν)_c: the Hessians are symmetric
-        out[:, :nm] = -(self.length_hessian @ nu[:n])[:, self.coords].T
+        out[:, :nm] = -self.muscle_hessians.apply(nu[:n])[:, self.coords].T
         if k:
             nJ = self.kinematics.contracted_point_derivatives(nu[:n], self.points)[..., self.coords]  # (k', 3, nc)
             out[:, nm:nm + 4 * k] = (nJ.transpose(2, 0, 1) @ self.friction_basis).reshape(-1, 4 * k)
@@ -737,7 +743,7 @@ class Statics:
         n, nx, nr = m.n, A.shape[1], A.shape[0]
         cs = np.asarray(coords, int)
         nc = len(cs)
-        H = m.length_hessian(st.q)  # (nmus, n, n)
+        H = m.length_hessians(st.q)
         kin = st.kinematic_terms
         pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)  # pyramid columns J_iᵀ D
         db = np.zeros((nc, nr))
@@ -757,7 +763,7 @@ class Statics:
         dbound[:, :nm] = np.where(at_lower[:nm], st.df_min_dL, st.df_max_dL) * -st.B[cs]
         return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
                                   n_muscles=nm, hessian=self._hessian(nx, nm, res.residual_weight), db=db, dbound=dbound,
-                                  length_hessian=H, kinematics=kin, points=pts, friction_basis=self.D)
+                                  muscle_hessians=H, kinematics=kin, points=pts, friction_basis=self.D)
 
     def effort_gradient(self, q: np.ndarray, res: StaticsResult, st: State | None = None,
                         derivs: ProblemDerivatives | None = None) -> np.ndarray:
