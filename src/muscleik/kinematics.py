@@ -96,8 +96,9 @@ class KinematicTerms:
     # ∂G/∂θ: MuJoCo's joint equalities tie each dependent dof to one master coordinate, so
     # ∂G[j, a]/∂θ_c is curvature[j, a] for c = a and 0 otherwise.
     curvature: np.ndarray  # (nv, n)
-    axes: np.ndarray  # (3, nv) world axis of every dof (0 for slides)
-    V: np.ndarray  # (3, nv) Σ_b m_b J_j(c_b) over the bodies dof j moves (kg·m or kg·m/rad)
+    cdof: np.ndarray  # (nv, 6) MuJoCo's dof motion [angular; linear] at each dof's subtree COM frame
+    com_offset: np.ndarray  # (nv, 3) COM of the subtree dof j moves − COM of its tree's root subtree
+    dof_mass: np.ndarray  # (nv,) mass of the subtree dof j moves
     anc: np.ndarray  # (nv, nv) dof ancestry
     J_points: np.ndarray  # (P, 3, nv) Jacobians of the contact points then the load points
     w_points: np.ndarray  # (P, 3, nv) angular Jacobians of their bodies
@@ -106,6 +107,20 @@ class KinematicTerms:
     gravity: np.ndarray  # (3,)
     point_dofs: np.ndarray  # (P, nd) from `point_dofs` (padded with nv)
     point_anc: np.ndarray  # (P, nd, nd) ancestry among each point's dofs
+
+    @property
+    def axes(self) -> np.ndarray:
+        """(3, nv) world axis of every dof (0 for slides)."""
+        return self.cdof[:, :3].T
+
+    @property
+    def V(self) -> np.ndarray:
+        """(3, nv) Σ_b m_b J_j(c_b) over the bodies dof j moves (kg·m or kg·m/rad): the subtree's
+        mass times the velocity of its COM under dof j."""
+        w, r = self.cdof[:, :3], self.com_offset
+        lin = self.cdof[:, 3:].T + np.stack([w[:, 1] * r[:, 2] - w[:, 2] * r[:, 1], w[:, 2] * r[:, 0] - w[:, 0] * r[:, 2],
+                                             w[:, 0] * r[:, 1] - w[:, 1] * r[:, 0]])
+        return self.dof_mass * lin
 
     def point_jacobian_derivatives(self) -> np.ndarray:
         """(P, 3, n, n): dJ[p, :, a, c] = ∂J_θ[p, :, a]/∂θ_c of J_θ = J G."""
@@ -137,7 +152,7 @@ class KinematicTerms:
         W = np.where(anc, T, np.where(anc.T, T.T, 0.0))  # W[i, j] = ∂τ_j/∂q_i
         G = self.G
         S = G.T @ W.T @ G
-        S[np.diag_indices_from(S)] += tau @ self.curvature
+        S.ravel()[:: S.shape[0] + 1] += tau @ self.curvature  # the diagonal
         return S
 
     def gravity_stiffness(self) -> np.ndarray:

@@ -214,6 +214,7 @@ class Model:
         self._jacr = np.zeros((3, self.m.nv))
         self._moment = np.zeros((self.m.nu, self.m.nv))
         self._nan_muscles = np.full(len(self.muscle_ids), np.nan)
+        self._body_ids: dict[str, int] = {}
         self._geometry = "exact"
         self.geometry = geometry
 
@@ -563,6 +564,26 @@ class Model:
             raise ModelError("length_hessian needs geometry='fitted'")
         return self.path_fit.hessians(self.theta(q))
 
+    def _body_id(self, name: str) -> int:
+        bid = self._body_ids.get(name)
+        if bid is None:
+            bid = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_BODY, name)
+            if bid < 0:
+                raise ModelError(f"unknown segment {name!r}")
+            self._body_ids[name] = bid
+        return bid
+
+    def _coupling_terms(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`coupling` and `coupling_curvature` at q, from one evaluation of the polynomials."""
+        G = self.G0.copy()
+        C = np.zeros((self.m.nv, self.n))
+        if len(self._dep_adr):
+            x = q[self.nq_root + self._dep_col - self.n_root] - self.m.qpos0[self._dep_madr]
+            c = self._dep_coef
+            G[self._dep_dof, self._dep_col] = c[:, 1] + x * (2 * c[:, 2] + x * (3 * c[:, 3] + x * 4 * c[:, 4]))
+            C[self._dep_dof, self._dep_col] = 2 * c[:, 2] + x * (6 * c[:, 3] + x * 12 * c[:, 4])
+        return G, C
+
     def coupling(self, q: np.ndarray) -> np.ndarray:
         """G = ∂q_full/∂θ (nv × n) at q."""
         G = self.G0.copy()
@@ -648,7 +669,7 @@ class Model:
         d.qpos[:] = qpos
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
-        G = self.coupling(q)
+        G, curvature = self._coupling_terms(q)
         if self._geometry == "fitted":
             length, dL = self.path_fit.lengths(self.theta(q))
             B = -dL.T
@@ -685,17 +706,20 @@ class Model:
             Jcom_sum += lm * Jp
             mass += lm
         k = len(self.contacts)
+        # One Jacobian per foot segment and per requested body, all carried through G by one
+        # product; contact points follow from their segment's (v = v_b + ω × r): far fewer
+        # MuJoCo calls than one mj_jac per point.
+        ids = [self._body_id(name) for name in bodies]
+        nb = len(self._contact_bodies) if k else 0
+        Jb = np.empty((nb + len(ids), 6, m.nv))
+        for j, bid in enumerate(list(self._contact_bodies[:nb]) + ids):
+            mujoco.mj_jacBody(m, d, Jb[j, :3], Jb[j, 3:], bid)
+        JbG_all = Jb @ G
         if k:
-            # One body Jacobian per foot segment, then every point from it (v = v_b + ω × r):
-            # far fewer MuJoCo calls than one mj_jac per point.
-            Jb = np.zeros((len(self._contact_bodies), 6, m.nv))
-            for j, bid in enumerate(self._contact_bodies):
-                mujoco.mj_jacBody(m, d, self._jac, self._jacr, bid)
-                Jb[j, :3], Jb[j, 3:] = self._jac, self._jacr
             xmat = d.xmat[self._contact_body].reshape(-1, 3, 3)
             r = (xmat @ self._contact_local[:, :, None])[:, :, 0]
             cpos = d.xpos[self._contact_body] + r
-            JbG = (Jb @ G)[self._contact_slot]  # (k, 6, n)
+            JbG = JbG_all[self._contact_slot]  # (k, 6, n)
             # v = v_body + ω × r for every point at once: [r]ᵀ× applied to the angular rows.
             S = np.zeros((len(r), 3, 3))
             S[:, 0, 1], S[:, 0, 2] = r[:, 2], -r[:, 1]
@@ -709,29 +733,22 @@ class Model:
             cpos = np.zeros((0, 3))
             Jcon = np.zeros((0, 3, self.n))
             J_pts = w_pts = np.zeros((0, 3, m.nv))
-        # Second-order terms (see muscleik.kinematics): dof axes and the subtree moments V_j.
-        axes = d.cdof[:, :3].T.copy()
-        cdof_lin = d.cdof[:, 3:]
+        # Second-order terms (see muscleik.kinematics): dof motions and subtree COM offsets.
         off = d.subtree_com[self._dof_body] - d.subtree_com[self._dof_tree_root]
-        V = (self._dof_mass[:, None] * (cdof_lin + np.cross(d.cdof[:, :3], off))).T
         if load_J:
             J_pts = np.concatenate([J_pts, np.array(load_J)])
             w_pts = np.concatenate([w_pts, np.array(load_w)])
-        kin = KinematicTerms(G=G, curvature=self.coupling_curvature(q), axes=axes, V=V, anc=self._dof_anc,
-                             J_points=J_pts, w_points=w_pts, n_contacts=k,
+        kin = KinematicTerms(G=G, curvature=curvature, cdof=d.cdof.copy(), com_offset=off, dof_mass=self._dof_mass,
+                             anc=self._dof_anc, J_points=J_pts, w_points=w_pts, n_contacts=k,
                              load_wrench=np.array(load_F).reshape(-1, 3), gravity=gvec,
                              point_dofs=self._point_dofs, point_anc=self._point_anc)
         st = State(q=q.copy(), qpos=qpos, G=G, length=length, B=B, f_min=f_min, f_max=f_max,
                    df_min_dL=dmin, df_max_dL=dmax, com=com_sum / mass, J_com=Jcom_sum / mass,
                    total_mass=mass, tau_gravity=tau, contact_pos=cpos, J_contact=Jcon, kinematic_terms=kin)
-        for name in bodies:
-            bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
-            if bid < 0:
-                raise ModelError(f"unknown segment {name!r}")
-            mujoco.mj_jacBody(m, d, self._jac, self._jacr, bid)
+        for j, (name, bid) in enumerate(zip(bodies, ids)):
             st.body_pos[name] = d.xpos[bid].copy()
             st.body_mat[name] = d.xmat[bid].reshape(3, 3).copy()
-            st.J_body[name] = np.vstack([self._jac @ G, self._jacr @ G])
+            st.J_body[name] = JbG_all[nb + j]
         return st
 
     # ------------------------------------------------------------------ default postures
