@@ -440,9 +440,20 @@ class Statics:
         cold[nx + ne:] = 0
         ok = False
         # Warm start first; then cold; then daqp's proximal-point iterations, which cope with the
-        # near-degenerate problems (many contact edges) where the plain dual active set stalls.
-        for attempt_sense, settings in ((sense, {}), (cold, {}), (cold, {"eps_prox": 1e-6})):
-            x, fval, flag, info = daqp.solve(H, np.zeros(nx), AC, bu, bl, attempt_sense, **settings)
+        # near-degenerate problems (many contact edges) where the plain dual active set stalls;
+        # last the same QP in unknowns scaled to unit cost (y = √h x), better conditioned when
+        # the weights span many orders of magnitude (root residuals priced like 1 N actuators),
+        # where the dual solver was seen to cycle on one exact instance and not on its neighbours.
+        for attempt_sense, settings, scaled in ((sense, {}, False), (cold, {}, False), (cold, {"eps_prox": 1e-6}, False),
+                                                (cold, {}, True)):
+            if scaled:
+                sc = 1.0 / np.sqrt(h)
+                y, fval, flag, info = daqp.solve(np.eye(nx), np.zeros(nx), AC * sc,
+                                                 np.concatenate([upper / sc, bu[nx:]]),
+                                                 np.concatenate([lower / sc, bl[nx:]]), attempt_sense.copy())
+                x = y * sc
+            else:
+                x, fval, flag, info = daqp.solve(H, np.zeros(nx), AC, bu, bl, attempt_sense, **settings)
             ok = flag == 1 and bounds_ok
             if ok:
                 res = np.abs(A @ x - b).max()

@@ -6,10 +6,10 @@ Each limit carries its level and says its rows; `residual_at(conf)` is how far t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import ConvexHull
 
 from muscleik.ik.config import FLOOR_SLACK, LOADED_FORCE, ZERO_WEIGHT, Level
 from muscleik.ik.configuration import Configuration, StepContext
@@ -120,24 +120,53 @@ class LoadedHeelsStay:
         return 0.0  # a condition on the step, not on a posture
 
 
+def support_edges(pts: np.ndarray) -> np.ndarray | None:
+    """(e, 3) edges [n_x, n_y, offset] of the convex hull of 2-D points (outward unit normal n,
+    n·p + offset ≤ 0 inside, counter-clockwise), or None when the points span no area (fewer
+    than three, or all on a line).
+
+    Andrew's monotone chain, written out because the foot has about a dozen points: scipy's
+    Qhull (`ConvexHull`, the tests' oracle) spends longer setting up than the whole hull takes
+    here, once per IK step. Collinear and repeated points are dropped, as Qhull merges them."""
+    P = sorted(map(tuple, np.asarray(pts, float).tolist()))
+
+    def chain(seq):
+        out: list = []
+        for x, y in seq:
+            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (y - out[-2][1])
+                                     - (out[-1][1] - out[-2][1]) * (x - out[-2][0])) <= 0.0:
+                out.pop()
+            out.append((x, y))
+        return out
+
+    V = chain(P)[:-1] + chain(reversed(P))[:-1]
+    if len(V) < 3:
+        return None
+    out = []
+    for (x0, y0), (x1, y1) in zip(V, V[1:] + V[:1]):
+        nx, ny = y1 - y0, x0 - x1
+        r = math.hypot(nx, ny)
+        nx, ny = nx / r, ny / r
+        out.append((nx, ny, -(nx * x0 + ny * y0)))
+    return np.array(out)
+
+
 def com_outside(st: State, mask: np.ndarray) -> float:
     """How far (m) the COM's ground projection lies outside the hull of the points in `mask`
-    (0 inside; 1 m when fewer than three points carry the body)."""
-    pts = st.contact_pos[mask, :2]
-    if len(pts) < 3:
+    (0 inside; 1 m when fewer than three points, or points all on a line, carry the body)."""
+    eq = support_edges(st.contact_pos[mask, :2]) if mask.sum() >= 3 else None
+    if eq is None:
         return 1.0
-    hull = ConvexHull(pts)
-    return max(0.0, float((hull.equations[:, :2] @ st.com[:2] + hull.equations[:, 2]).max()))
+    return max(0.0, float((eq[:, :2] @ st.com[:2] + eq[:, 2]).max()))
 
 
 def _depth_inside(st: State, mask: np.ndarray) -> float:
     """How far (m) the COM's ground projection lies inside the hull of the points in `mask`
     (negative outside; −1 m with fewer than three points)."""
-    pts = st.contact_pos[mask, :2]
-    if len(pts) < 3:
+    eq = support_edges(st.contact_pos[mask, :2]) if mask.sum() >= 3 else None
+    if eq is None:
         return -1.0
-    hull = ConvexHull(pts)
-    return -float((hull.equations[:, :2] @ st.com[:2] + hull.equations[:, 2]).max())
+    return -float((eq[:, :2] @ st.com[:2] + eq[:, 2]).max())
 
 
 @dataclass(frozen=True)
@@ -153,10 +182,10 @@ class SupportPolygon:
     def rows(self, ctx: StepContext) -> Rows:
         st, mask = ctx.st, ctx.mask
         pts = st.contact_pos[mask, :2]
-        if len(pts) < 3:
+        eq = support_edges(pts) if len(pts) >= 3 else None
+        if eq is None:
             return Rows.empty(self.level, self.name, ctx.model.n, "m")
-        hull = ConvexHull(pts)
-        nrm, off = hull.equations[:, :2], hull.equations[:, 2]  # n·p + off ≤ 0 inside
+        nrm, off = eq[:, :2], eq[:, 2]  # n·p + off ≤ 0 inside
         hi = -off - nrm @ st.com[:2] - ctx.config.polygon_margin
         G = [nrm @ st.J_com[:2]]
         # The polygon is that of the contacts at the start of the step: a heel that leaves the
