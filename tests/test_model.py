@@ -80,6 +80,28 @@ def test_hill_bounds_match_mujoco_actuator_force(exact, bent):
         np.testing.assert_allclose(-d.actuator_force[model.muscle_ids], expected, rtol=1e-10, atol=1e-9)
 
 
+def test_hill_bounds_match_mujocos_muscle_functions_on_every_branch(model):
+    """Lengths spread over every piece of the curves (both sides of optimal, beyond lmin/lmax,
+    the passive curve's quadratic and linear parts), the compiled and the array bounds against
+    MuJoCo's mju_muscleGain/mju_muscleBias one muscle at a time."""
+    from muscleik.muscles import force_bounds, force_bounds_numpy
+
+    m, ids = model.m, model.muscle_ids
+    rng = np.random.default_rng(11)
+    lr = m.actuator_lengthrange[ids]
+    for _ in range(5):
+        L = lr[:, 0] + rng.uniform(-0.6, 1.8, len(ids)) * (lr[:, 1] - lr[:, 0])
+        want_max = np.array([mujoco.mju_muscleGain(L[i], 0.0, lr[i], m.actuator_acc0[a], m.actuator_gainprm[a, :9])
+                             + mujoco.mju_muscleBias(L[i], lr[i], m.actuator_acc0[a], m.actuator_biasprm[a, :9])
+                             for i, a in enumerate(ids)])
+        want_min = np.array([mujoco.mju_muscleBias(L[i], lr[i], m.actuator_acc0[a], m.actuator_biasprm[a, :9])
+                             for i, a in enumerate(ids)])
+        for fn in (force_bounds, force_bounds_numpy):
+            f_min, f_max, _, _ = fn(model.muscle, L)
+            np.testing.assert_allclose(f_min, -want_min, rtol=1e-10, atol=1e-9)
+            np.testing.assert_allclose(f_max, -want_max, rtol=1e-10, atol=1e-9)
+
+
 def test_hill_bound_derivatives_match_finite_differences(model, bent):
     st = model.evaluate(bent)
     from muscleik.muscles import force_bounds

@@ -13,6 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+try:  # compiled bounds (a dependency); the numpy version is the fallback
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
+
 _MINVAL = 1e-15
 
 
@@ -71,6 +76,57 @@ def force_bounds(p: MuscleParams, length: np.ndarray):
     FV(0) = 1). Returns (f_min, f_max, df_min/dL, df_max/dL), derivatives in N/m. Same curves as
     `active_length_curve`/`passive_length_curve`, with the parameter-only constants precomputed.
     """
+    if numba is None:
+        return force_bounds_numpy(p, length)
+    c = p._c
+    out = np.empty((4, len(length)))
+    _bounds_kernel(np.asarray(length, float), p.range0, p.lr0, c["inv_L0"], p.lmin, p.lmax, c["a"], c["b"],
+                   c["w1"], c["w2"], c["w3"], c["w4"], p.fpmax, p.f0, out)
+    return out[0], out[1], out[2], out[3]
+
+
+def _bounds_kernel(length, range0, lr0, inv_L0, lmin, lmax, a, b, w1, w2, w3, w4, fpmax, f0, out):
+    """`force_bounds_numpy` one muscle at a time (compiled by numba: the array version is some
+    twenty numpy calls on 80-element arrays, most of its cost overhead)."""
+    for i in range(len(length)):
+        x = range0[i] + (length[i] - lr0[i]) * inv_L0[i]
+        left = x <= 1.0
+        outer = (x <= a[i]) if left else (x > b[i])
+        if left:
+            w = w1[i] if outer else w2[i]
+        else:
+            w = w4[i] if outer else w3[i]
+        if outer:
+            end = lmin[i] if left else lmax[i]
+        else:
+            end = 1.0
+        u = abs(x - end) / w
+        sign = 1.0 if left else -1.0
+        fl = 0.5 * u * u if outer else 1.0 - 0.5 * u * u
+        dfl = sign * u / w
+        if not (x >= lmin[i] and x <= lmax[i]):
+            fl = 0.0
+            dfl = 0.0
+        v = max(x - 1.0, 0.0) / w3[i]
+        if v <= 1.0:
+            fp = fpmax[i] * 0.5 * v * v
+            dfp = v * (fpmax[i] / w3[i])
+        else:
+            fp = fpmax[i] * (v - 0.5)
+            dfp = fpmax[i] / w3[i]
+        k = f0[i] * inv_L0[i]
+        out[0, i] = f0[i] * fp
+        out[1, i] = f0[i] * (fl + fp)
+        out[2, i] = k * dfp
+        out[3, i] = k * (dfl + dfp)
+
+
+if numba is not None:
+    _bounds_kernel = numba.njit(cache=True)(_bounds_kernel)
+
+
+def force_bounds_numpy(p: MuscleParams, length: np.ndarray):
+    """`force_bounds` as array operations (without numba, and the tests' second implementation)."""
     c = p._c
     x = p.range0 + (length - p.lr0) * c["inv_L0"]
     left = x <= 1.0

@@ -284,6 +284,7 @@ class Statics:
         self._is_heel = np.array([c.kind == "heel" for c in model.contacts], bool)
         self._warm: tuple | None = None  # (key, sense)
         self._H = None  # ((nx, nm), diagonal, dense) of the last problem size
+        self._daqp_models: dict = {}  # (unknowns, rows) -> (daqp workspace, its Hessian diagonal)
         self._setup_branches()
 
     # ------------------------------------------------------------------ problem data
@@ -486,6 +487,8 @@ class Statics:
                                                  np.concatenate([upper / sc, bu[nx:]]),
                                                  np.concatenate([lower / sc, bl[nx:]]), attempt_sense.copy())
                 x = y * sc
+            elif attempt_sense is sense and not settings:
+                x, fval, flag, info = self._daqp_warm(H, AC, bu, bl, sense)
             else:
                 x, fval, flag, info = daqp.solve(H, np.zeros(nx), AC, bu, bl, attempt_sense, **settings)
             ok = flag == 1 and bounds_ok
@@ -540,6 +543,21 @@ class Statics:
                              active_lower=at_lo[:nm], active_upper=at_up[:nm], solve_ms=ms,
                              cost=float(0.5 * np.sum(h * x * x)), residual_force=res_f, residual_moment=res_m,
                              x=x, multipliers=lam, sense=new_sense, demand=demand, residual_weight=rw, kkt=kkt)
+
+    def _daqp_warm(self, H, AC, bu, bl, sense):
+        """daqp on a workspace kept per problem size: the Hessian (the same diagonal for every
+        posture with this contact set) is factored once, not at every solve."""
+        key = (H.shape[0], AC.shape[0])
+        model = self._daqp_models.get(key)
+        if model is None or not np.array_equal(model[1], np.diag(H)):
+            d = daqp.Model()
+            flag, _ = d.setup(H, np.zeros(H.shape[0]), AC, bu, bl, sense.copy())
+            if flag < 0:
+                return daqp.solve(H, np.zeros(H.shape[0]), AC, bu, bl, sense)
+            self._daqp_models[key] = model = (d, np.diag(H).copy())
+        else:
+            model[0].update(A=AC, bupper=bu, blower=bl, sense=sense.copy())
+        return model[0].solve()
 
     def _on_active_set(self, q, A, b, C, dvec, lower, upper, h, sense, nx, ne) -> "ActiveSetSolution | None":
         """The QP's solution if the warm-start active set (`sense`) is optimal, else None.
