@@ -710,9 +710,10 @@ class Model:
         # product; contact points follow from their segment's (v = v_b + ω × r): far fewer
         # MuJoCo calls than one mj_jac per point.
         ids = [self._body_id(name) for name in bodies]
-        nb = len(self._contact_bodies) if k else 0
+        feet = list(self._contact_bodies) if k else []
+        nb = len(feet)
         Jb = np.empty((nb + len(ids), 6, m.nv))
-        for j, bid in enumerate(list(self._contact_bodies[:nb]) + ids):
+        for j, bid in enumerate(feet + ids):
             mujoco.mj_jacBody(m, d, Jb[j, :3], Jb[j, 3:], bid)
         JbG_all = Jb @ G
         if k:
