@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import inspect
 import time
 from dataclasses import dataclass, field
@@ -88,6 +89,7 @@ class IKState:
         return f"{name} not met ({shown})"
 
 
+@functools.lru_cache(maxsize=None)
 def _statics_accepts(name: str) -> bool:
     return name in inspect.signature(Statics.solve).parameters
 
