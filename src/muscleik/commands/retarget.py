@@ -35,6 +35,9 @@ def register(sub) -> None:
                    help="subject mass for scaling the plates' forces to the model (default: from the plates)")
     p.add_argument("--no-reserves", action="store_true",
                    help="no reserve actuators: frames the muscles cannot hold stay infeasible")
+    p.add_argument("--no-trunk-markers", action="store_true",
+                   help="with a lumbar spine (--model myolegs_abdomen): keep the IK's trunk for the dynamics "
+                        "instead of the shoulder markers' motion")
     p.add_argument("--treadmill-speed", type=finite_float, default=None, metavar="M_S",
                    help="belt speed (m/s; 0: overground); default: estimated from the feet")
     p.add_argument("--reference", default=None, metavar="FILE",
@@ -68,7 +71,7 @@ def _options(args):
                            treadmill_speed=args.treadmill_speed, reference=args.reference, cutoff_hz=args.cutoff,
                            dynamics=not args.no_dynamics, video=not args.no_video, grf_loads=args.grf_as_loads,
                            subject_mass=args.subject_mass, reserves=not args.no_reserves, drive=args.drive,
-                           processes=args.processes)
+                           processes=args.processes, trunk_markers=not args.no_trunk_markers)
 
 
 def cmd_check_map(args) -> int:

@@ -60,6 +60,7 @@ class RetargetOptions:
     grf_loads: bool = True
     subject_mass: float | None = None  # kg, for scaling the plates' forces (None: from the plates)
     reserves: bool = True  # reserve actuators on the joints in frames the muscles cannot hold
+    trunk_markers: bool = True  # a lumbar spine moves as the shoulder markers say (dynamics); see retarget.trunk
     cutoff_hz: float = 6.0  # low-pass of the postures before the inverse dynamics
     dynamics: bool = True  # muscle forces from the clip's inverse dynamics (timed input)
     residual_force: float = 1.0  # N and N·m: root residuals priced like OpenSim's 1 N actuators
@@ -688,6 +689,7 @@ class RetargetResult:
             out["body_weight_n"] = float(self.model.body_mass * 9.81)
             out["cutoff_hz"] = d.cutoff_hz
             out["grf_as_loads"] = bool(d.grf_loads)
+            out["trunk_source"] = d.trunk_source
             if d.grf_loads:
                 out["subject_mass_kg"] = d.subject_mass_kg
                 out["grf_scale"] = d.grf_scale
@@ -729,6 +731,8 @@ class DynamicsResult:
     first_failed: np.ndarray | None = None  # (T,) the first solve failed (then retried, see `_rescue`)
     residual_retried: np.ndarray | None = None  # (T,) solved with RETRY_RESIDUAL_FACTOR × cheaper residuals
     grf_loads: bool = False  # the plates' forces were known loads (else contact unknowns)
+    trunk_source: str = "rigid"  # "rigid" torso, trunk joints as the "ik" left them, or from the shoulder "markers"
+    q: np.ndarray | None = None  # (T, nq) the postures the dynamics used (the IK's, trunk joints from the markers)
     grf_scale: float | None = None  # model mass / subject mass applied to the plates' forces
     subject_mass_kg: float | None = None
 
@@ -820,7 +824,8 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
         t = clock()
         dynres = dynamic_statics(model, prep, q, cutoff_hz=opts.cutoff_hz, residual_force=opts.residual_force,
                                  grf_loads=opts.grf_loads and prep.plates is not None, subject_mass=opts.subject_mass,
-                                 grf_threshold=opts.grf_threshold, reserves=opts.reserves)
+                                 grf_threshold=opts.grf_threshold, reserves=opts.reserves,
+                                 trunk_markers=opts.trunk_markers)
         forces, feasible = dynres.forces, dynres.feasible
         timings["dynamics"] = clock() - t
     reference = compare_reference(model, prep, q, opts.reference) if opts.reference else None
@@ -1133,7 +1138,7 @@ def _rescue(model: Model, statics, st, mask, demand, rw, failed, reserves: bool)
 
 def dynamic_statics(model: Model, prep: Prepared, q: np.ndarray, *, cutoff_hz: float | None = 6.0,
                     residual_force: float = 1.0, grf_loads: bool = False, subject_mass: float | None = None,
-                    grf_threshold: float = 20.0, reserves: bool = True) -> DynamicsResult:
+                    grf_threshold: float = 20.0, reserves: bool = True, trunk_markers: bool = True) -> DynamicsResult:
     """Muscle forces frame by frame from the motion's inverse dynamics: B f + J_cᵀλ + r =
     M q̈ + c − τ_g, contacts only at the feet in stance (none in flight), root residuals r priced
     like OpenSim's residual actuators of optimal force `residual_force` (N, N·m) against the
@@ -1144,10 +1149,21 @@ def dynamic_statics(model: Model, prep: Prepared, q: np.ndarray, *, cutoff_hz: f
     external loads), entering the demand as Jᵀ F at the centre of pressure; a foot so loaded has no
     contact unknowns, and the root residual is then what kinematics and plates disagree on. The
     forces are × model mass / subject mass (`subject_mass` kg, None: from the plates, see
-    `grf.subject_mass`): the model is not scaled to the subject."""
+    `grf.subject_mass`): the model is not scaled to the subject.
+
+    `trunk_markers`: a model with a lumbar spine moves its trunk as the clip's shoulder markers
+    say (`retarget.trunk`) for the dynamics and the statics; the IK left the trunk joints free."""
     from muscleik import dynamics as dyn
     from muscleik.statics import Statics
 
+    trunk_source = "rigid" if not getattr(model, "trunk_joints", None) else "ik"
+    if trunk_markers and trunk_source == "ik":
+        from muscleik.retarget.trunk import clip_trunk_motion, with_trunk
+
+        motion = clip_trunk_motion(prep) if hasattr(prep, "mapping") else None
+        if motion is not None:
+            q = with_trunk(model, q, motion)
+            trunk_source = "markers"
     mo, D = dyn.demand(model, q, prep.clip.rate, cutoff_hz)
     T = len(q)
     loads = None
@@ -1199,7 +1215,7 @@ def dynamic_statics(model: Model, prep: Prepared, q: np.ndarray, *, cutoff_hz: f
             cf[:, j] += loads.foot_force(s)
     return DynamicsResult(D, forces, feasible, rf, rm, cf, cutoff_hz, reserve=reserve, first_failed=short,
                           residual_retried=retried,
-                          grf_loads=loads is not None,
+                          grf_loads=loads is not None, trunk_source=trunk_source, q=q,
                           grf_scale=None if loads is None else loads.scale,
                           subject_mass_kg=None if loads is None else mass)
 
