@@ -746,3 +746,21 @@ def test_cli_run_quarter_speed_trajectory_is_slower(tmp_path, any_ik, capsys):
         played[speed] = float(rows[-1][0]) - stats["tracking_started_s"]
     assert played["1"] == pytest.approx(0.4, abs=0.06)
     assert played["0.25"] == pytest.approx(1.6, abs=0.1)
+
+
+def test_cli_run_with_the_ik_in_its_own_process(tmp_path, capsys):
+    # the real IK (minimum-norm criterion: the quicker one) built in the solver process
+    from muscleik.cli import main
+
+    rc = main(["run", "dynamixel_leg", "--sim", "--input", "trajectory:squat", "--duration", "3", "--rate", "250",
+               "--criterion", "min_norm", "--solver-process", "--overlap-read", "--json",
+               "--hold-after", "0.5", "--park-after", "2"])  # a loaded machine may starve the solver a while
+    stats = json.loads(capsys.readouterr().out)
+    assert rc == 0 and stats["faults"] == [] and stats["torque_off_at_exit"], stats["faults"]
+    fig = stats["solver_figures"]
+    assert fig["mode"] == "process" and fig["postures"] > 10 and fig["rate_hz"] > 0
+    assert stats["modes"].get("track", 0) > 0 and stats["max_tracking_error_rad"] < 0.05
+    rc = main(["run", "dynamixel_leg", "--sim", "--input", "trajectory:squat", "--duration", "1",
+               "--model", str(tmp_path / "no_such_model.xml"), "--solver-process"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no_such_model.xml" in err, err

@@ -203,7 +203,7 @@ class ControlLoop:
         self.bus = bus
         self.solver = solver
         if isinstance(solver, SolverProcess):
-            solver.configure(rig.human_joints, rig.lower, rig.upper)
+            solver.configure(rig.human_joints, rig.lower, rig.upper, stall_after_s=(options or LoopOptions()).hold_after_s)
             self.feed = solver
         else:
             self.feed = _InlineFeed(solver, rig)

@@ -17,7 +17,8 @@ tick only posts targets and picks up postures:
   interval at which they came (a first-order hold, one solver interval late): never
   extrapolated, and since both ends are inside the limits' box, so is every point between.
   The result then goes through the loop's `SafetyFilter` like any other desired posture.
-- **Watchdog**: no posture for `stall_after_s` while targets are being posted is a stall (a
+- **Watchdog**: no posture for `stall_after_s` (default: the loop's stale-input threshold,
+  `hold_after_s`, 0.1 s) while targets are being posted is a stall (a
   fault named ``solver-stall``, once per episode; desired = None, so the filter holds and,
   after its park time, parks). The process exiting or its socket closing is ``solver-died``:
   the loop holds, parks and stops.
@@ -60,11 +61,11 @@ _FEET = ("left", "right")
 _HEAD = struct.Struct("<IIddd?")
 
 STALL_AFTER_S = 0.1  # no posture for this long while targets are posted: a stall (as stale input)
-# Added to the solver process's nice value. It computes all the time; the servo tick (real-time
-# where allowed) and the kernel work behind the serial port (tty buffers are pushed by ordinary
-# kernel worker threads) must win a contended core. 10: a 500 Hz run on 12 emulated servos under
-# load had tick p99 1.6 ms at nice 10 vs 2.0 ms at nice 0, with the same solver rate (≈ 187 Hz).
-SOLVER_NICE = 10
+# Added to the solver process's nice value (≥ 0). 0 by default: at +10 the servo tick's tail
+# was a little shorter under load (p99 1.6 vs 2.0 ms in one 500 Hz comparison), but on a machine
+# loaded by other work the solver then starved (30 Hz instead of ≈ 170 Hz, 51 stalls in 20 s).
+# The tick itself is protected by its real-time slot (`LoopOptions.realtime`), not by this.
+SOLVER_NICE = 0
 START_TIMEOUT_S = 300.0  # model loading (and a first path fit) on a loaded machine
 STOP_TIMEOUT_S = 5.0
 
@@ -142,12 +143,13 @@ class SolverProcess:
     SOLVER_NICE), so that the servo tick and the bus come first when the cores are short.
     """
 
-    def __init__(self, factory: Callable[[], PostureSolver], *, stall_after_s: float = STALL_AFTER_S,
+    def __init__(self, factory: Callable[[], PostureSolver], *, stall_after_s: float | None = None,
                  nice: int = SOLVER_NICE, start_timeout_s: float = START_TIMEOUT_S):
-        if not stall_after_s > 0:
+        if stall_after_s is not None and not stall_after_s > 0:
             raise ValueError("stall_after_s must be > 0")
         self.factory = factory
-        self.stall_after_s = float(stall_after_s)
+        # None: the loop's stale-input threshold (hold_after_s), else STALL_AFTER_S
+        self.stall_after_s = stall_after_s
         self.nice = int(nice)
         self.start_timeout_s = start_timeout_s
         self.joint_names: tuple[str, ...] = ()
@@ -158,9 +160,13 @@ class SolverProcess:
         self._lower = self._upper = None
 
     # ------------------------------------------------------------------ life cycle
-    def configure(self, rig_joints: Sequence[str], lower: np.ndarray, upper: np.ndarray) -> None:
+    def configure(self, rig_joints: Sequence[str], lower: np.ndarray, upper: np.ndarray,
+                  stall_after_s: float | None = None) -> None:
         """The rig's human joint names in its order and its joint limits (rad): postures are
-        sent in that order and clipped into those limits."""
+        sent in that order and clipped into those limits. `stall_after_s` applies when none
+        was given to the constructor (the loop passes its stale-input threshold)."""
+        if self.stall_after_s is None:
+            self.stall_after_s = float(stall_after_s or STALL_AFTER_S)
         self._rig_names = tuple(rig_joints)
         self._lower = np.asarray(lower, float).copy()
         self._upper = np.asarray(upper, float).copy()

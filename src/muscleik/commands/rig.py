@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import math
 import signal
 import sys
@@ -15,6 +16,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from muscleik.cli_types import positive_float
+from muscleik.solver_process import SolverStartError
 from muscleik.rig import ConfigError, RigConfig, calibration_document, calibration_path_for, load_rig, write_calibration
 from muscleik.strict_json import dumps
 
@@ -73,6 +75,14 @@ def _torque_text(stats: dict) -> str:
     return f"NOT CONFIRMED for actuators {stats['unreachable_at_exit']}"
 
 
+def _solver_lines(fig: dict | None) -> list[str]:
+    if not fig or fig.get("mode") != "process":
+        return []
+    lat = fig["latency_ms"]
+    return [f"solver process        {fig['rate_hz']:.1f} Hz, {fig['postures']} postures, {fig['stalls']} stalls",
+            f"command latency       median {lat['median']:.1f} ms, p99 {lat['p99']:.1f} ms (targets -> command)"]
+
+
 def _summary_table(stats: dict) -> str:
     t, ik = stats["tick_ms"], stats["ik_ms"]
     lines = [
@@ -81,6 +91,7 @@ def _summary_table(stats: dict) -> str:
         f"{stats['overruns']} overruns",
         f"tick                  median {t['median']:.3f} ms, p99 {t['p99']:.3f} ms, max {t['max']:.3f} ms",
         f"IK step               median {ik['median']:.3f} ms, p99 {ik['p99']:.3f} ms",
+        *_solver_lines(stats.get("solver_figures")),
         f"max tracking error    {stats['max_tracking_error_rad']:.4f} rad",
         f"stopped by            {stats['stop_reason']}",
         f"torque off at exit    {_torque_text(stats)}",
@@ -93,7 +104,8 @@ def _summary_table(stats: dict) -> str:
     if stats.get("input_errors"):
         lines.append(f"input errors          {stats['input_errors']} reads raised (treated as no input)")
     for f in stats["faults"]:
-        who = f"actuator {f['actuator_id']}" if f["actuator_id"] is not None else "bus"
+        who = (f"actuator {f['actuator_id']}" if f["actuator_id"] is not None
+               else "solver" if f["kind"].startswith("solver") else "bus")
         when = "before the first tick" if f["time_s"] is None else f"at {f['time_s']:.3f} s (tick {f['tick']})"
         lines.append(f"FAULT {when}  {who}  {f['kind']}: {f['message']}")
     if stats.get("record"):
@@ -123,14 +135,29 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     rate = args.rate or rig.rate_hz
     try:
-        solver = make_solver(args.criterion, rate, args.model)
+        if args.solver_process:
+            # the IK in its own process; the model is built there (and here only for a mocap clip)
+            from muscleik.solver_process import SolverProcess
+
+            solver = SolverProcess(functools.partial(make_solver, args.criterion, rate, args.model))
+            clip_model = None
+            if args.input.startswith("mocap:"):
+                from muscleik.model import Model, ModelError
+
+                try:
+                    clip_model = Model(args.model)
+                except ModelError as e:
+                    raise RuntimeError(str(e)) from None
+        else:
+            solver = make_solver(args.criterion, rate, args.model)
+            clip_model = getattr(solver, "model", None)
     except (RuntimeError, ValueError) as e:
         print(f"error: muscleik run: {e}", file=sys.stderr)
         return EXIT_USAGE
     try:
         opts = {"speed": args.speed} if args.speed is not None else {}
-        if args.input.startswith("mocap:") and getattr(solver, "model", None) is not None:
-            opts["model"] = solver.model  # the clip is fitted to the model the IK drives
+        if args.input.startswith("mocap:") and clip_model is not None:
+            opts["model"] = clip_model  # the clip is fitted to the model the IK drives
         source = open_input(args.input, **opts)
     except (ValueError, ConfigError, RuntimeError, OSError) as e:
         print(f"error: --input {args.input}: {e}", file=sys.stderr)
@@ -140,7 +167,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"input: listening for UDP targets on {address[0]}:{address[1]}", file=sys.stderr, flush=True)
     options = LoopOptions(rate_hz=rate, duration_s=args.duration, record=args.record,
                           allow_torque_on=args.allow_torque_on, hold_after_s=args.hold_after,
-                          park_after_s=args.park_after)
+                          park_after_s=args.park_after, realtime=args.realtime, overlap_read=args.overlap_read)
     try:
         with open_bus_and_twin(rig, args.sim, args.sim_fault) as (bus, twin):
             if twin is not None:
@@ -157,6 +184,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             finally:
                 if view is not None:
                     view.close()
+    except SolverStartError as e:
+        source.close()
+        print(f"error: muscleik run: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except ValueError as e:  # bad fault spec, unknown model, ...
         source.close()
         print(f"error: {e}", file=sys.stderr)
@@ -164,6 +195,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     stats["config"] = str(args.config)
     stats["sim"] = bool(args.sim)
     stats["input"] = args.input
+    stats["solver_figures"] = stats.get("solver")  # mode, rate, step time, command latency
     stats["solver"] = type(solver).__name__
     if args.record:
         write_summary(stats, Path(args.record).with_suffix(".summary.json"))
@@ -285,6 +317,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--view", action="store_true",
                    help="operator window: IK posture, the rig's measured posture, pelvis target, support polygon "
                         "(needs a display; without one the run says so and carries on)")
+    p.add_argument("--solver-process", action="store_true",
+                   help="run the IK in its own process: the tick sends the targets and interpolates its postures "
+                        "(for rates the IK step cannot keep up with; the summary gives the solver's rate and latency)")
+    p.add_argument("--overlap-read", action="store_true",
+                   help="request each tick's state read after its goal write and collect it at the next tick")
+    p.add_argument("--realtime", action="store_true",
+                   help="ask the OS for a real-time slot for the tick (needs root or CAP_SYS_NICE; falls back)")
     p.add_argument("--json", action="store_true", help="print the statistics as JSON")
     p.set_defaults(func=cmd_run)
 
