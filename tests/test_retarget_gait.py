@@ -414,8 +414,13 @@ def test_real_overground_walk_moves_and_is_tracked(overground):
 
 def test_real_overground_stance_is_not_crouched(overground):
     """The stance knee against the knee the markers imply (hip centre, knee and ankle markers):
-    the issue's first attempt had it 23° too flexed. Measured +2.7° (right) and +3.6° (left)."""
+    the issue's first attempt had it 23° too flexed. Measured −1.5° (right) and −2.4° (left); from
+    the pelvis and foot poses alone (no knee targets) it was +2.5° and +3.8°."""
     s = overground.summary()
+    # the knee markers set the knee near extension (calibrated on the flexed frames)
+    kt = s["knee_targets"]
+    assert kt["r"]["source"] == "markers" and kt["l"]["source"] == "markers"
+    assert kt["pelvis_shift_max_m"] < 0.02
     assert abs(s["stance_knee_vs_markers_deg"]) < 5.0
     assert all(abs(v) < 6.0 for v in s["stance_knee_vs_markers_side_deg"].values())
     assert s["stance_knee_vs_markers_rms_deg"] < 7.0

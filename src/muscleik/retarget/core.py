@@ -239,6 +239,10 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
     shift = {side: np.zeros((clip.n_frames, 3)) for side in SIDES}
     knee = {}
     with_clusters = mapping.clusters_in(clip) if opts.fit and opts.knee_clusters else {}
+    if (opts.fit and opts.knee_clusters and mapping.kind == "markers" and mapping.legs
+            and set(mapping.knees) == set(SIDES) and set(mapping.ankles) == set(SIDES)):
+        # knee and ankle markers: the knee angle they imply (hip centre, knee and ankle markers)
+        with_clusters = {side: with_clusters.get(side, "markers") for side in SIDES}
     if with_clusters:
         pelvis_pos, shift, knee = leg_knee_targets(model, q_ref, mapping, P, pelvis_pos, pelvis_mat, stance.contact,
                                                    clip.rate, with_clusters)
@@ -414,7 +418,9 @@ def leg_knee_table(model: Model, q_ref: np.ndarray, side: str) -> tuple[np.ndarr
 
 def leg_knee_targets(model: Model, q_ref: np.ndarray, mapping: Mapping, P: dict, pelvis_pos: np.ndarray,
                      pelvis_mat: np.ndarray, contact: dict, rate: float, clusters: dict):
-    """Knee targets near extension from the thigh and shank clusters.
+    """Knee targets near extension from the thigh and shank clusters (`clusters[side]` their
+    names), or from the knee angle the knee and ankle markers imply with the hip centre
+    (`clusters[side] == "markers"`, a map with those markers and no clusters).
 
     With the pelvis and foot poses fixed the knee angle follows from the hip-to-ankle distance,
     and near extension that distance hardly changes with the angle: 5 mm of it is about 8° of
@@ -452,7 +458,12 @@ def leg_knee_targets(model: Model, q_ref: np.ndarray, mapping: Mapping, P: dict,
         dstar[s] = dcur[s]
         if s not in clusters:
             continue
-        c = leg_cluster_knee(P, *clusters[s])
+        if clusters[s] == "markers":
+            u, v = hip[s] - P[mapping.knees[s]], P[mapping.ankles[s]] - P[mapping.knees[s]]
+            cos = np.sum(u * v, axis=1) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+            c = 180.0 - np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        else:
+            c = leg_cluster_knee(P, *clusters[s])
         w = (theta_d > KNEE_CALIBRATE_DEG[0]) & (theta_d < KNEE_CALIBRATE_DEG[1])
         med = float(np.median(theta_d[contact[s]])) if contact[s].any() else float("nan")
         rep = {"source": "distance", "calibration_frames": int(w.sum()), "stance_knee_median_deg": med}
@@ -472,7 +483,7 @@ def leg_knee_targets(model: Model, q_ref: np.ndarray, mapping: Mapping, P: dict,
             blend = np.maximum(blend, 1.0 - on)
         target = np.maximum(blend * theta_d + (1.0 - blend) * np.polyval(g, c), KNEE_MIN_DEG)
         dstar[s] = np.interp(np.radians(target), th, d)
-        rep["source"] = "clusters"
+        rep["source"] = "markers" if clusters[s] == "markers" else "clusters"
         rep["knee_change_rms_deg"] = float(np.sqrt(np.mean((target - theta_d) ** 2)))
     # the pelvis rises by what the feet in stance ask (first order: along the leg's vertical part)
     ask = np.full((T, 2), np.nan)
