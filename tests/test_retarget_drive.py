@@ -185,3 +185,21 @@ def test_a_seam_that_disagrees_falls_back_to_one_process(both, model, excerpt, m
 def test_processes_option_is_checked():
     with pytest.raises(ValueError, match="processes=3"):
         RetargetOptions(processes=3)
+
+
+def test_a_postures_only_pass_skips_the_statics_and_moves_the_same(model, excerpt):
+    """`make_ik(statics=False)` (the demand pass): solves report no statics where the criterion
+    does not use it, and take the same steps; the muscle criterion keeps its statics."""
+    from muscleik.retarget import load_mapping, prepare
+
+    p = prepare(excerpt, load_mapping("opensim_gait2392"), model)
+    goals = p.goals(True)[:6]
+    q_ref = model.standing_posture()
+    opts = RetargetOptions()
+    full = track_goals(model, make_ik(model, "min_norm", q_ref, True), q_ref, goals, opts)
+    light = track_goals(model, make_ik(model, "min_norm", q_ref, True, statics=False), q_ref, goals, opts)
+    assert all(s.statics is not None for s in full) and all(s.statics is None for s in light)
+    np.testing.assert_array_equal(np.array([s.q for s in full]), np.array([s.q for s in light]))
+    assert [s.iterations for s in full] == [s.iterations for s in light]
+    muscle = track_goals(model, make_ik(model, "muscle", q_ref, True, statics=False), q_ref, goals[:2], opts)
+    assert all(s.statics is not None for s in muscle)

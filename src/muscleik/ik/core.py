@@ -300,7 +300,7 @@ class IK:
         if self.config.heel_down_candidate and pelvis.error(conf.state) > max(tol, HEEL_DOWN_TRIGGER):
             it, times = self._heels_down_candidate(goal, pelvis, max_iter, tol, it, times)
         st = conf.state
-        res = conf.statics_result()
+        res = conf.statics_result() if self.config.solve_statics or self.config.criterion == "muscle" else None
         resid = self.residuals(goal)
         outcome = Outcome.MET if all(v <= MET_TOL[u] or lv > Level.PELVIS for lv, v, u in resid.values()) else Outcome.UNMET
         if pelvis.error(st) > max(tol, 1e-3):

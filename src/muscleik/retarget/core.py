@@ -780,7 +780,7 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
         # motion: a minimum-norm pass gives it (the targets fix the posture up to the toes).
         from muscleik import dynamics as dyn
 
-        first, log = track_pass(model, "min_norm", q_ref, goals, opts)
+        first, log = track_pass(model, "min_norm", q_ref, goals, opts, statics=False)  # postures only
         steps["first_pass"] = log["steps"]
         seams["first_pass"] = log.get("seam")
         t = clock()
@@ -875,23 +875,23 @@ SEAM_TOL_RAD = 2e-3  # rad: twice the IK's stopping step (CONVERGED_STEP); a sea
 
 
 def track_pass(model: Model, criterion: str, q_ref: np.ndarray, goals: list, opts: RetargetOptions, bar=None,
-               guide: np.ndarray | None = None) -> tuple[list, dict]:
+               guide: np.ndarray | None = None, statics: bool = True) -> tuple[list, dict]:
     """One IK pass over `goals` with a fresh IK of `criterion` (see `track_goals`), in one or two
-    processes (`opts.processes`, `track_parallel`). Returns ([Tracked] per frame, log: "steps",
-    and "seam" when split)."""
+    processes (`opts.processes`, `track_parallel`). `statics`: see `make_ik`. Returns ([Tracked]
+    per frame, log: "steps", and "seam" when split)."""
     import multiprocessing as mp
 
     # a daemonic process (a worker pool's) may not start one: there the pass runs here
     if opts.processes > 1 and len(goals) >= PARALLEL_MIN_FRAMES and not mp.current_process().daemon:
-        return track_parallel(model, criterion, q_ref, goals, opts, bar, guide)
+        return track_parallel(model, criterion, q_ref, goals, opts, bar, guide, statics)
     log = {}
-    states = track_goals(model, make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive), q_ref, goals, opts,
+    states = track_goals(model, make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive, statics=statics), q_ref, goals, opts,
                          bar, guide=guide, log=log)
     return [Tracked.of(st) for st in states], log
 
 
 def track_parallel(model: Model, criterion: str, q_ref: np.ndarray, goals: list, opts: RetargetOptions, bar=None,
-                   guide: np.ndarray | None = None) -> tuple[list, dict]:
+                   guide: np.ndarray | None = None, statics: bool = True) -> tuple[list, dict]:
     """The pass split at frame m (the middle, moved by half the child's extra work) into two processes (a
     forked child: the model is not loaded again). This process tracks frames 0…m, the child
     m…T−1: started at the guide's
@@ -916,7 +916,7 @@ def track_parallel(model: Model, criterion: str, q_ref: np.ndarray, goals: list,
         try:
             log = {}
             c0 = time.process_time()
-            ik = make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive)
+            ik = make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive, statics=statics)
             states = track_goals(model, ik, q_ref, goals[start:], opts, guide=sub(start, T), log=log)
             send.send(("ok", [Tracked.of(st) for st in states[m - start:]], (log["steps"], time.process_time() - c0)))
         except BaseException:  # noqa: BLE001  (reported to the parent, which raises)
@@ -930,7 +930,7 @@ def track_parallel(model: Model, criterion: str, q_ref: np.ndarray, goals: list,
     try:
         log = {}
         c0 = time.process_time()
-        head = track_goals(model, make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive), q_ref,
+        head = track_goals(model, make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive, statics=statics), q_ref,
                            goals[:m + 1], opts, bar, guide=sub(0, m + 1), log=log)
         cpu = time.process_time() - c0
         kind, tail, (tail_steps, tail_cpu) = recv.recv()
@@ -945,7 +945,7 @@ def track_parallel(model: Model, criterion: str, q_ref: np.ndarray, goals: list,
             "steps": [log["steps"], tail_steps], "cpu_s": [cpu, tail_cpu], "overlap": m - start}
     if seam["fell_back"]:
         log = {}
-        states = track_goals(model, make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive), q_ref, goals,
+        states = track_goals(model, make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive, statics=statics), q_ref, goals,
                              opts, guide=guide, log=log)
         return [Tracked.of(st) for st in states], {"steps": log["steps"] + sum(seam["steps"]), "seam": seam}
     if bar:
@@ -1046,15 +1046,19 @@ PREDICT_APPROACH_STEPS = 10
 PREDICT_APPROACH_ITER = 3
 
 
-def make_ik(model: Model, criterion: str, q_ref: np.ndarray, dynamic: bool, drive: str = "predictive"):
+def make_ik(model: Model, criterion: str, q_ref: np.ndarray, dynamic: bool, drive: str = "predictive",
+            statics: bool = True):
     """The IK for a clip. `dynamic`: timed input, balance by the dynamics (`balance="dynamic"`),
     not by the COM over the support polygon (single support and flight have no static balance).
-    `drive` (see `track_goals`): "predictive" allows position steps of `PREDICT_STEP_M`."""
+    `drive` (see `track_goals`): "predictive" allows position steps of `PREDICT_STEP_M`.
+    `statics` False: solves do not report the statics where the criterion does not need it (a
+    pass that only gives postures)."""
     from muscleik.ik import IK, IKConfig
 
     if drive not in DRIVES:
         raise ValueError(f"drive={drive!r}: choose one of {', '.join(DRIVES)}")
     step = {"max_pelvis_step": PREDICT_STEP_M} if drive == "predictive" else {}
+    step["solve_statics"] = statics
     if not dynamic:
         return IK(model, IKConfig(criterion=criterion, **step), q0=q_ref)
     # Loaded heels may lift within a step: in gait the static contact forces the IK computes are
