@@ -152,7 +152,7 @@ class KinematicTerms:
         W = np.where(anc, T, np.where(anc.T, T.T, 0.0))  # W[i, j] = ∂τ_j/∂q_i
         G = self.G
         S = G.T @ W.T @ G
-        S.ravel()[:: S.shape[0] + 1] += tau @ self.curvature  # the diagonal
+        S.flat[:: S.shape[0] + 1] += tau @ self.curvature  # the diagonal
         return S
 
     def gravity_stiffness(self) -> np.ndarray:

@@ -77,6 +77,7 @@ class StaticsResult:
     sense: np.ndarray | None = None
     demand: np.ndarray | None = None
     residual_weight: tuple | None = None
+    system: tuple | None = None  # (q, A, b, C, d) the problem was built from, reused by `problem_derivatives`
 
     def grf_vertical(self, model: Model) -> dict[str, float]:
         out = {}
@@ -462,7 +463,7 @@ class Statics:
                 x, fval, flag, info = daqp.solve(H, np.zeros(nx), AC, bu, bl, attempt_sense, **settings)
             ok = flag == 1 and bounds_ok
             if ok:
-                res = np.abs(A @ x - b).max()
+                res = residual = float(np.abs(A @ x - b).max())
                 scale = max(1.0, np.abs(b).max())
                 viol = max(0.0, (lower - x).max(), (x - upper).max(), (C @ x - dvec).max(initial=0.0))
                 ok = res <= 1e-6 * scale and viol <= 1e-6 * max(1.0, np.abs(upper[np.isfinite(upper)]).max())
@@ -504,11 +505,11 @@ class Statics:
         else:
             tau_c = np.einsum("kin,ki->n", st.J_contact, cf)
             base_res = (st.B @ x[:nm] + tau_c - st.tau_required)[: m.n_root]
-        residual = float(np.abs(A @ x - b).max())
         return StaticsResult(True, x[:nm].copy(), mask.copy(), cf, residual, base_res, self.ground, "optimal",
                              active_lower=at_lo[:nm], active_upper=at_up[:nm], solve_ms=ms,
                              cost=float(0.5 * np.sum(h * x * x)), residual_force=res_f, residual_moment=res_m,
-                             x=x, multipliers=lam, sense=new_sense, demand=demand, residual_weight=rw)
+                             x=x, multipliers=lam, sense=new_sense, demand=demand, residual_weight=rw,
+                             system=(st.q, A, b, C, dvec))
 
     def _daqp_warm(self, H, AC, bu, bl, sense):
         """daqp on a workspace kept per problem size: the Hessian (the same diagonal for every
@@ -693,9 +694,13 @@ class Statics:
         if st is None:
             st = m.evaluate(q)
         mask = res.contact_mask
-        A, b, lower, upper, rows, nm = self.problem(st, mask, res.demand, res.residual_weight)
+        if res.system is not None and np.array_equal(res.system[0], st.q):
+            _, A, b, C, dvec = res.system  # the problem as the solve built it at this posture
+            nm = len(m.muscle_names)
+        else:
+            A, b, lower, upper, rows, nm = self.problem(st, mask, res.demand, res.residual_weight)
+            C, dvec = self._ineq(st, mask, A.shape[1], nm)
         nx = A.shape[1]
-        C, dvec = self._ineq(st, mask, nx, nm)
         act = (res.sense[nx + A.shape[0]:] & _ACTIVE).astype(bool) if len(dvec) else np.zeros(0, bool)
         A = np.vstack([A, C[act]])
         b = np.concatenate([b, dvec[act]])

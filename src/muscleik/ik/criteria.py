@@ -51,7 +51,7 @@ def criterion_hessian(ctx: StepContext, criterion: str | None = None) -> np.ndar
         if cfg.weight == "normalised":
             df = df / ctx.model.muscle.f0[:, None]
         H = df.T @ df
-        H = H + cfg.damping * max(CURVATURE_FLOOR, np.trace(H) / n) * np.eye(n)
+        H.flat[:: n + 1] += cfg.damping * max(CURVATURE_FLOOR, np.trace(H) / n)  # + damping·I
     return H / max(CURVATURE_FLOOR, np.trace(H) / n)
 
 

@@ -177,9 +177,17 @@ class LexicographicSolver:
         nqp = 0
         k = 0
         single = False
+        relaxed_any = False  # while no level was relaxed, the hard rows so far are a prefix of qp's own stack
+
+        def hard(first: int, last: int):
+            if not relaxed_any:  # the same rows as stacked, in the same order: no restacking
+                stop = int(qp.break_points[last - 1]) if last else n
+                return self._hard_stacked(qp.H, qp.f, qp.A[: stop - n], qp.bl[:stop], qp.bu[:stop])
+            return self._hard(qp.H, qp.f, lo, hi, fixed + blocks[first:last])
+
         while k < L:
             end = k + 1 if single else (hint if hint is not None and k < hint else L)
-            sol = self._hard(qp.H, qp.f, lo, hi, fixed + blocks[k:end])
+            sol = hard(k, end)
             nqp += 1
             if sol is not None:
                 fixed += blocks[k:end]
@@ -192,7 +200,7 @@ class LexicographicSolver:
                 good, bad = k, end  # [k:good] is known feasible, [k:bad] infeasible
                 while bad - good > 1:
                     mid = (good + bad) // 2
-                    sol = self._hard(qp.H, qp.f, lo, hi, fixed + blocks[k:mid])
+                    sol = hard(k, mid)
                     nqp += 1
                     if sol is not None:
                         good, x, final = mid, sol, True
@@ -209,13 +217,14 @@ class LexicographicSolver:
             if relaxed is not None:
                 fixed.append(relaxed[0])
                 x, final = relaxed[1], False
+            relaxed_any = True  # from here on the hard rows are no longer qp's own prefix
             # else: the level is left out of this step (its residual says so); never a dead stop.
             first_unmet = qp.levels[k] if first_unmet is None else first_unmet
             k += 1
             single = False
         if not final:
             # The criterion in the freedom left by every level as achieved.
-            sol = self._hard(qp.H, qp.f, lo, hi, fixed)
+            sol = hard(L, L) if not relaxed_any else self._hard(qp.H, qp.f, lo, hi, fixed)
             nqp += 1
             x = sol if sol is not None else x
         self.hint = first_unmet
@@ -229,6 +238,11 @@ class LexicographicSolver:
             bu = np.concatenate([hi] + [b[2] for b in blocks])
         else:
             A, bl, bu = np.zeros((0, len(f))), lo, hi
+        return LexicographicSolver._hard_stacked(H, f, A, bl, bu)
+
+    @staticmethod
+    def _hard_stacked(H, f, A, bl, bu):
+        """The criterion under rows bl ≤ [x; A x] ≤ bu held hard (simple bounds first), or None."""
         x, _, flag, _ = daqp.solve(H, f, A, bu, bl, np.zeros(len(bu), dtype=np.int32), primal_tol=PRIMAL_TOL)
         if flag not in _SOLVED or not np.isfinite(x).all():
             return None
