@@ -9,8 +9,8 @@ step time, and the command latency (targets posted → command sent); the state 
 requested at the end of a tick and collected at the start of the next (`LoopOptions.overlap_read`;
 `bus_read_ms` is how long that collect took, i.e. how long a tick waited for the bus). A
 shorter run of the loop as it was — the IK stepped inside the tick, write then read — in the
-same bench is the baseline (`in_tick`). The tick asks for a real-time slot (`scheduling` says
-whether it got one). When the IK is not importable a fixed
+same bench is the baseline (`in_tick`; also with the real-time tick, so only the structure
+differs). The tick asks for a real-time slot (`scheduling` says whether it got one). When the IK is not importable a fixed
 posture stands in and the result says so (`solver`).
 """
 
