@@ -503,3 +503,21 @@ def test_real_overground_walk_stance_with_plates_under_some_steps(model):
                     read_storage(DATA / "rajagopal_walk_grf.mot").column(f"ground_force_{s}_vy")) for s in ("r", "l")]
     for s, f in zip(("r", "l"), fz):
         assert np.all(p.contact[s][f > 100.0])
+
+
+def test_a_runners_knee_keeps_the_hip_to_ankle_distance(model):
+    """The run's stance knee is flexed about 40°, where the hip-to-ankle distance measures it
+    well and the clusters (soft tissue moving at impact) made it worse (4.0° → 5.7° RMS on the
+    whole run): with its clusters present, the run keeps the distance and its targets as they
+    were; the walk's stance knee (22°, 25°) takes the clusters."""
+    p = prepare(read_clip(DATA / "hamner_run_legs.trc"), load_mapping(MAP), model, model.standing_posture(),
+                RetargetOptions(grf=str(RUN_GRF)))
+    kt = p.knee
+    for s in ("r", "l"):
+        assert kt[s]["source"] == "distance" and kt[s]["stance_knee_median_deg"] > 30.0
+    assert np.all(p.pelvis_shift == 0.0)
+    plain = prepare(read_clip(RUN), load_mapping(MAP), model, model.standing_posture(), RetargetOptions(grf=str(RUN_GRF)))
+    np.testing.assert_allclose(p.pelvis_pos, plain.pelvis_pos, atol=1e-9)
+    np.testing.assert_allclose(p.toes["r"][0], plain.toes["r"][0], atol=1e-9)
+    walk = prepare(read_clip(WALK), load_mapping(MAP), model, model.standing_posture(), RetargetOptions(grf=str(WALK_GRF)))
+    assert all(walk.knee[s]["source"] == "clusters" and walk.knee[s]["stance_knee_median_deg"] < 30.0 for s in ("r", "l"))
