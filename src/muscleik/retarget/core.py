@@ -881,8 +881,10 @@ def track_pass(model: Model, criterion: str, q_ref: np.ndarray, goals: list, opt
     per frame, log: "steps", and "seam" when split)."""
     import multiprocessing as mp
 
-    # a daemonic process (a worker pool's) may not start one: there the pass runs here
-    if opts.processes > 1 and len(goals) >= PARALLEL_MIN_FRAMES and not mp.current_process().daemon:
+    # a daemonic process (a worker pool's) may not start one, and without fork the child would load
+    # the model again: there the pass runs here
+    if (opts.processes > 1 and len(goals) >= PARALLEL_MIN_FRAMES and not mp.current_process().daemon
+            and "fork" in mp.get_all_start_methods()):
         return track_parallel(model, criterion, q_ref, goals, opts, bar, guide, statics)
     log = {}
     states = track_goals(model, make_ik(model, criterion, q_ref, dynamic=True, drive=opts.drive, statics=statics), q_ref, goals, opts,
