@@ -764,3 +764,17 @@ def test_cli_run_with_the_ik_in_its_own_process(tmp_path, capsys):
                "--model", str(tmp_path / "no_such_model.xml"), "--solver-process"])
     err = capsys.readouterr().err
     assert rc == 2 and "no_such_model.xml" in err, err
+
+
+def test_realtime_tick_is_fifo_while_ticking_and_restored_after():
+    # Where the OS refuses (no root / CAP_SYS_NICE) the run says "default" and ticks as usual.
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    seen = []
+    bus = FakeBus(DXL.actuator_specs())
+    opts = LoopOptions(rate_hz=200, duration_s=0.5, startup_speed=1.0, realtime=True,
+                       on_tick=lambda *a: seen.append(os.sched_getscheduler(0)))
+    stats = ControlLoop(DXL, bus, FakeSolver(DXL.human_joints), TrajectorySource(quick_squat()), opts).run()
+    assert stats["faults"] == [] and stats["ticks"] > 10 and seen
+    expected = os.SCHED_FIFO if stats["scheduling"] == "realtime" else before[0]
+    assert stats["scheduling"] in ("realtime", "default") and set(seen) == {expected}
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before

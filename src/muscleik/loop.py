@@ -187,6 +187,7 @@ def _to_realtime() -> tuple[str, Callable[[], None]]:
 
 
 PARKED_TOL_RAD = 1e-3  # a dead solver's run ends when every joint is this close to parking
+REALTIME_MIN_SLEEP_S = 1e-4  # a real-time tick sleeps at least this long, also after an overrun
 TICK_PRIORITY = 5  # SCHED_FIFO priority of the tick (1..99); the bus emulators ask for 10
 
 
@@ -398,6 +399,7 @@ class ControlLoop:
 
     def _tick_loop(self, start, present, stats, tick_ms, recorder) -> float:
         opts = self.options
+        scheduling = stats["scheduling"]
         rig = self.rig
         n = len(rig.joints)
         period = self.period
@@ -550,6 +552,10 @@ class ControlLoop:
             if done > next_t:
                 stats["overruns"] += 1
                 next_t = done  # do not try to catch up with a burst of ticks
+                if scheduling == "realtime":
+                    # a real-time tick that keeps overrunning would shut every ordinary task out
+                    # of its core, the kernel's tty workers that carry the bus replies among them
+                    time.sleep(REALTIME_MIN_SLEEP_S)
             else:
                 time.sleep(next_t - done)
         if pending is not None:  # the last tick's state read, still outstanding
