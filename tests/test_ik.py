@@ -8,7 +8,8 @@ import pytest
 from scipy.spatial import ConvexHull
 
 from muscleik import experiments as ex
-from muscleik.ik import (IK, MET_TOL, ORDER_TOL, Goal, IKConfig, Level, Outcome, StepStatus, make_loop_solver, solve_step, stack)
+from muscleik.ik import (IK, MET_TOL, ORDER_TOL, Goal, IKConfig, LexicographicSolver, Level, Outcome, Rows, StepStatus,
+                         make_loop_solver, solve_step, stack)
 from muscleik.targets import Targets
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -425,3 +426,72 @@ def test_height_task_squat_gives_both_paper_results_with_the_default_posture_ter
     assert max(s40["heel_rise_m"].values()) <= 0.005  # (2): heels down under the load
     assert s0["com_ap_m"] - s40["com_ap_m"] >= 0.01  # and the COM nearer the heels
     assert max(mn["heel_rise_m"].values()) >= 0.020  # the criterion decides it, not the levels
+
+
+def _two_level_qp(lower: Level):
+    # x = (a, b), criterion ½‖x‖², trust region |x_i| ≤ 1. A target a + b = 1.5 at the pelvis
+    # level (reachable: a = b = 0.75), and b ≤ 0.2 at `lower` (the "heel" must not rise above
+    # 0.2): with the full pelvis step, b ≥ 0.5, so the lower level cannot be met.
+    pelvis = Rows(Level.PELVIS, "target", np.array([[1.0, 1.0]]), np.array([1.5]), np.array([1.5]), "m")
+    below = Rows(lower, "heel", np.array([[0.0, 1.0]]), np.array([-np.inf]), np.array([0.2]), "m")
+    bounds = Rows(Level.HARD, "trust", np.eye(2), -np.ones(2), np.ones(2), "rad", simple=True)
+    return stack(np.eye(2), np.zeros(2), [bounds, pelvis, below])
+
+
+def test_contact_level_shortens_the_pelvis_step_instead_of_being_relaxed():
+    # Closed form: half the pelvis step (a + b = 0.75) keeps b ≤ 0.2; the criterion's minimiser
+    # on that line with b ≤ 0.2 is a = 0.55, b = 0.2.
+    x, _ = LexicographicSolver().solve(_two_level_qp(Level.CONTACT))
+    np.testing.assert_allclose(x, [0.55, 0.2], atol=1e-7)
+
+
+def test_other_levels_keep_the_strict_order_below_a_target():
+    # The same rows with the lower level a soft segment target: strict order, the pelvis gets
+    # its full step and the lower level its least violation (b = 0.5, a = 1 at the trust region).
+    x, _ = LexicographicSolver().solve(_two_level_qp(Level.SEGMENTS))
+    np.testing.assert_allclose(x, [1.0, 0.5], atol=1e-6)
+
+
+@pytest.mark.parametrize("step, seed", [(0.01, 3), (0.01, 5), (0.02, 0)])
+def test_squat_cycle_comes_back_to_standing_whatever_the_rounding(model, step, seed):
+    # The return to standing used to be bistable: the start posture moved by 2e-7 rad (seed 3, 5)
+    # or 2 cm frames ended the cycle on tiptoe (heels 75 mm up, pelvis 1.4–2 mm short). Cause: a
+    # loaded heel crept up by the steps' curvature until it left the contact band, and a pelvis
+    # step at the trust region lifted the heels; the toes' polygon then tipped the body forward.
+    ik = IK(model, IKConfig())
+    p0 = ik.pelvis0.copy()
+    ik.solve(p0)
+    q_start = ik.q.copy()
+    if seed:
+        q = q_start.copy()
+        q[7:] += np.random.default_rng(seed).normal(0.0, 2e-7, q.size - 7)
+        ik.q = q
+    heels = [i for i, c in enumerate(model.contacts) if c.kind == "heel"]
+    n = int(round(0.20 / step))
+    for k in list(range(1, n + 1)) + list(range(n - 1, -1, -1)):
+        r = ik.solve(p0 + np.array([0.0, 0.0, -k * step]))
+    assert r.state.contact_pos[heels, 2].max() <= 0.002
+    assert r.outcome is Outcome.MET and r.pelvis_error <= 0.002
+    assert np.abs(model.difference(r.q, q_start)[model.n_root:]).max() <= np.radians(2.0)
+
+
+def test_a_loaded_heel_that_crept_up_is_brought_back_into_the_contact_band(model):
+    from muscleik.ik.limits import LoadedHeelsStay
+
+    ik = IK(model, IKConfig())
+    ik.solve(ik.pelvis0)
+    ctx = ik.context(ik.goal(ik.pelvis0))
+    heels = np.array([c.kind == "heel" for c in model.contacts])
+    z = ctx.st.contact_pos[heels, 2]
+    rows = LoadedHeelsStay(heels).rows(ctx)
+    assert len(rows) == int(heels.sum())  # standing: every heel loaded
+    hold = 0.2 * ik.config.contact_tol
+    np.testing.assert_allclose(rows.hi, 1e-7 + np.minimum(0.0, hold - z), atol=1e-12)
+    # A heel at 0.6 mm (inside the 1 mm band) must come down by 0.4 mm, not merely stay.
+    from types import SimpleNamespace
+    cp = ctx.st.contact_pos.copy()
+    cp[np.flatnonzero(heels)[0], 2] = 0.6e-3
+    moved = SimpleNamespace(model=ctx.model, config=ctx.config, statics=ctx.statics,
+                            st=SimpleNamespace(contact_pos=cp, J_contact=ctx.st.J_contact))
+    hi = LoadedHeelsStay(heels).rows(moved).hi
+    assert hi[0] == pytest.approx(1e-7 - 0.4e-3, abs=1e-12)

@@ -13,7 +13,10 @@ BALANCE_MODES = ("static", "dynamic")
 
 class Level(IntEnum):
     """Priorities of one IK step, highest first. A lower level never makes a higher one worse
-    (beyond `ORDER_TOL`); each task or limit object says its own level.
+    (beyond `ORDER_TOL`), with one exception: contact complementarity may shorten the pelvis's
+    step toward its target (½, ¼, ⅛ of it) when the full step would lift a loaded heel that a
+    shorter one keeps down; the pelvis then gets there over more steps. Each task or limit
+    object says its own level.
 
     HARD      joint limits, trust region, floor: always feasible (Δθ = 0 meets them), so the
               step can always be taken.

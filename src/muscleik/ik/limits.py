@@ -113,8 +113,14 @@ class LoadedHeelsStay:
             return Rows.empty(self.level, self.name, n, "m")
         loaded = self.heels & (ctx.statics.contact_forces[:, 2] > LOADED_FORCE)
         k = int(loaded.sum())
+        # No higher than now, and back down to a fifth of the contact band when it has climbed above
+        # that: held only at "no higher", a heel climbs by the steps' curvature (≈ 1 mm per
+        # 0.1 rad step near standing) until it leaves the band, the support polygon shrinks to
+        # the toes and balance tips the body forward onto them.
+        z = ctx.st.contact_pos[loaded, 2]
+        hold = 0.2 * ctx.config.contact_tol
         return Rows(self.level, self.name, ctx.st.J_contact[loaded, 2, :], np.full(k, -np.inf),
-                    np.full(k, FLOOR_SLACK), "m")
+                    FLOOR_SLACK + np.minimum(0.0, hold - z), "m")
 
     def residual_at(self, conf: Configuration) -> float:
         return 0.0  # a condition on the step, not on a posture

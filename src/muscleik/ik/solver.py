@@ -154,6 +154,11 @@ class LexicographicSolver:
     search hint that does not change the result), then that level alone, then all the rest; a
     group that fails is bisected to its first unmet level. Cost: 1 QP when every level is met,
     typically 3–5 when one is not.
+
+    One exception to the strict order (`_slower`): when contact complementarity cannot be met
+    below a target level that was met in full, a shorter step toward that level's targets
+    (½, ¼, ⅛) that keeps it met is taken instead; the target's error is then approached over
+    more steps rather than bought by lifting a loaded heel.
     """
 
     def __init__(self):
@@ -208,6 +213,16 @@ class LexicographicSolver:
                         bad = mid
                 fixed += blocks[k:good]
                 k = good
+            part = self._slower(qp.H, qp.f, lo, hi, fixed, blocks, k) if qp.levels[k] in SLOWER_FOR else (None, None, 0)
+            nqp += part[2]
+            if part[0] is not None:
+                # The level above approaches its targets more slowly, and this level is met.
+                fixed[-1:] = [part[0], blocks[k]]
+                x, final = part[1], True
+                first_unmet = qp.levels[k - 1] if first_unmet is None else first_unmet
+                k += 1
+                single = False
+                continue
             relaxed = None
             for reg in SLACK_REGS:  # a larger regulariser only where the dual solver fails
                 relaxed = self._least_violation(qp.H, qp.f, lo, hi, fixed, blocks[k], reg)
@@ -252,6 +267,37 @@ class LexicographicSolver:
             return None
         return np.asarray(x, float)
 
+    def _slower(self, H, f, lo, hi, fixed, blocks, k):
+        """Level k (contact complementarity, `SLOWER_FOR`) met by a shorter step toward the
+        targets of the level just above it: the one exception to the strict order.
+
+        A target level met in one step can still take that step in a way the next level forbids
+        when the step is as long as the trust region allows: near standing, a pelvis asked to
+        rise its full step per iteration gets part of it from the ankles and lifts the loaded
+        heels, which the contact level below would have kept down at a shorter step; once a heel
+        is off the floor the support polygon is the toes', and balance tips the body forward onto
+        them (a squat that came back up on tiptoe, or not, by rounding). The higher
+        level's error is not lost, only approached over more steps. So before level k is
+        relaxed, the equality targets of level k − 1 (when it was met exactly in this step) are
+        scaled by ½, ¼, ⅛ and tried hard with level k; the first that is feasible is the step.
+        Where no shorter step helps (the ankle at its limit in a squat: the pelvis cannot go
+        lower at all without a heel rising), level k is relaxed as before and the higher level
+        keeps its full step. Returns (the scaled block k − 1, Δθ, QPs) or (None, None, QPs)."""
+        if k < 1 or not fixed or fixed[-1] is not blocks[k - 1]:
+            return None, None, 0
+        G, l, u = blocks[k - 1]
+        eq = np.isfinite(l) & (l == u) & (l != 0)
+        if not eq.any():
+            return None, None, 0
+        tries = 0
+        for a in SLOWER_STEPS:
+            scaled = (G, np.where(eq, l * a, l), np.where(eq, u * a, u))
+            tries += 1
+            sol = self._hard(H, f, lo, hi, fixed[:-1] + [scaled, blocks[k]])
+            if sol is not None:
+                return scaled, sol, tries
+        return None, None, tries
+
     def _least_violation(self, H, f, lo, hi, fixed, block, reg):
         """min ‖v‖² + reg·‖x‖² s.t. fixed levels, lo − v ≤ G x ≤ hi + v, v ≥ 0.
 
@@ -286,6 +332,8 @@ class LexicographicSolver:
         return (G, l - v - FREEZE_TOL, u + v + FREEZE_TOL), x
 
 
+SLOWER_STEPS = (0.5, 0.25, 0.125)  # shorter steps of a level above an unmet one, tried before relaxing it
+SLOWER_FOR = frozenset({Level.CONTACT})  # the levels a shorter step of the level above may keep met
 SLACK_REGS = (1e-8, 1e-6, 1e-4)  # weights of ‖Δθ‖² while a level's violation is minimised (first that solves)
 PROX = 1e-6  # daqp's proximal-point iterations for the slack QPs (their plain dual solve was seen to fail)
 FREEZE_TOL = 1e-9  # solver units: room added to a level's achieved violation when it is frozen
