@@ -342,7 +342,10 @@ CHILD = textwrap.dedent("""
     rig = load_rig("dynamixel_leg", calibration=False)
     specs = rig.actuator_specs()
     with start_twin("dynamixel", specs, [], mode="thread") as twin:
-        bus = create_bus("dynamixel", specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params})
+        # This test is about the recording surviving kill -9, not about reply latency: a reply
+        # deadline generous enough that a loaded machine does not end the loop with a no-reply.
+        bus = create_bus("dynamixel", specs, **{**rig.bus.params, **getattr(twin, "loop_params", {}), **twin.bus_params,
+                                                "timeout_ms": 500})
         stats = ControlLoop(rig, bus, FakeSolver(rig.human_joints), open_input("trajectory:squat"),
                             LoopOptions(duration_s=60, record=sys.argv[1])).run()
         stats["twin_torque"] = [int(twin.value(i, "torque_enable")) for i in rig.ids]
@@ -362,7 +365,7 @@ def _start_child(tmp_path):
         if rec.exists() and len(rec.read_text().splitlines()) > 100:
             return proc, rec
         if proc.poll() is not None:
-            pytest.fail(f"child exited early: {proc.stderr.read()}")
+            pytest.fail(f"child exited early (rc {proc.returncode}): {proc.stderr.read()} {proc.stdout.read()[-2000:]}")
         time.sleep(0.05)
     proc.kill()
     pytest.fail("child loop did not start recording")
