@@ -38,6 +38,14 @@ GROUND_MODELS = ("contact", "prescribed")
 FRICTION = 0.8
 CONTACT_TOL = 1e-3  # m: a point this close to the floor may carry force
 _EQ = 5  # daqp sense: equality
+# The daqp workspace kept per problem size (`Statics._daqp_warm`) is updated with each solve's
+# constraints. On some problem sequences (the dynamics of an overground walk: root residuals,
+# changing demand) every *updated* solve was seen to cycle to daqp's iteration limit (10⁴
+# iterations, ≈ 0.12 s) where a fresh daqp.solve of the same problem takes ≈ 60. So the workspace
+# attempt gets a smaller limit (its failures fall through to the fresh cold solve), and a
+# workspace whose failures a fresh solve rescued this many times in a row is no longer used.
+WORKSPACE_ITER_LIMIT = 1000
+WORKSPACE_MAX_FAILURES = 3
 _ACTIVE, _LOWER = 1, 2
 
 
@@ -261,6 +269,8 @@ class Statics:
         self._warm: tuple | None = None  # (key, sense)
         self._H = None  # ((nx, nm), diagonal, dense) of the last problem size
         self._daqp_models: dict = {}  # (unknowns, rows) -> (daqp workspace, its Hessian diagonal)
+        self._daqp_stale: dict = {}  # (unknowns, rows) -> workspace failures in a row that a fresh solve rescued
+        self._daqp_workspace_failed = None
         self._setup_branches()
 
     # ------------------------------------------------------------------ problem data
@@ -412,6 +422,7 @@ class Statics:
         """
         m = self.model
         t0 = time.perf_counter()
+        self._daqp_workspace_failed = None
         if mask is None:
             mask = self.contact_mask(st)
         if demand is not None:
@@ -469,6 +480,9 @@ class Statics:
                 ok = res <= 1e-6 * scale and viol <= 1e-6 * max(1.0, np.abs(upper[np.isfinite(upper)]).max())
             if ok or not bounds_ok:
                 break
+        if ok and self._daqp_workspace_failed is not None:
+            key_ws = self._daqp_workspace_failed
+            self._daqp_stale[key_ws] = self._daqp_stale.get(key_ws, 0) + 1
         k = len(m.contacts)
         cf = np.zeros((k, 3))
         ms = (time.perf_counter() - t0) * 1e3
@@ -515,16 +529,25 @@ class Statics:
         """daqp on a workspace kept per problem size: the Hessian (the same diagonal for every
         posture with this contact set) is factored once, not at every solve."""
         key = (H.shape[0], AC.shape[0])
+        if self._daqp_stale.get(key, 0) >= WORKSPACE_MAX_FAILURES:
+            return daqp.solve(H, np.zeros(H.shape[0]), AC, bu, bl, sense)
         model = self._daqp_models.get(key)
         if model is None or not np.array_equal(model[1], np.diag(H)):
             d = daqp.Model()
+            settings = dict(d.settings)
+            settings["iter_limit"] = WORKSPACE_ITER_LIMIT
+            d.settings = settings
             flag, _ = d.setup(H, np.zeros(H.shape[0]), AC, bu, bl, sense.copy())
             if flag < 0:
                 return daqp.solve(H, np.zeros(H.shape[0]), AC, bu, bl, sense)
             self._daqp_models[key] = model = (d, np.diag(H).copy())
         else:
             model[0].update(A=AC, bupper=bu, blower=bl, sense=sense.copy())
-        return model[0].solve()
+        out = model[0].solve()
+        self._daqp_workspace_failed = key if out[2] != 1 else None
+        if out[2] == 1:
+            self._daqp_stale[key] = 0
+        return out
 
     def _infeasible(self, st, mask, A, b, lower, upper, rows, nm, ms, flag) -> StaticsResult:
         """Least-squares relaxation: which DOFs the muscles (and ground) cannot hold, by how much."""
