@@ -401,6 +401,45 @@ def overground(model):
     return retarget(RAJ, model, RetargetOptions(criterion="min_norm", reference=str(RAJ_IK)))
 
 
+def test_overground_dynamics_statics_does_not_cycle_in_the_reused_workspace(overground, model, monkeypatch):
+    """On this walk's dynamics every solve in daqp's reused (updated) workspace cycled to the
+    10⁴-iteration limit (≈ 0.12 s each; a fresh solve of the same QP takes ≈ 60 iterations):
+    dynamic_statics took 22 s. Counted in daqp iterations (not time) over 40 frames, and the
+    forces against fresh solves of every frame (the workspace never used)."""
+    import daqp
+
+    import muscleik.statics as S
+    from muscleik.retarget.core import dynamic_statics
+
+    iters = []
+    real_solve, real_warm = daqp.solve, S.Statics._daqp_warm
+
+    def counted_solve(*a, **k):
+        out = real_solve(*a, **k)
+        iters.append(out[3]["iterations"])
+        return out
+
+    def counted_warm(self, *a):
+        n = len(iters)
+        out = real_warm(self, *a)
+        if len(iters) == n:  # the workspace solved it (else daqp.solve did, counted there)
+            iters.append(out[3]["iterations"])
+        return out
+
+    monkeypatch.setattr(S.daqp, "solve", counted_solve)
+    monkeypatch.setattr(S.Statics, "_daqp_warm", counted_warm)
+    prep, q = overground.prepared, overground.q[:40]
+    got = dynamic_statics(model, prep, q)
+    assert got.feasible.all()
+    assert sum(iters) <= 40 * 200 + 3 * S.WORKSPACE_ITER_LIMIT  # was ≈ 37 × 10⁴
+    monkeypatch.setattr(S, "WORKSPACE_MAX_FAILURES", 0)  # the oracle: a fresh daqp.solve every frame
+    fresh = dynamic_statics(model, prep, q)
+    assert fresh.feasible.all()
+    np.testing.assert_allclose(got.forces, fresh.forces, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(got.residual_force, fresh.residual_force, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(got.residual_moment, fresh.residual_moment, rtol=0, atol=1e-6)
+
+
 def test_real_overground_walk_moves_and_is_tracked(overground):
     s = overground.summary()
     assert s["map"] == "opensim_rajagopal" and s["frames"] == 238

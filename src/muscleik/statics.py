@@ -43,7 +43,8 @@ _EQ = 5  # daqp sense: equality
 # changing demand) every *updated* solve was seen to cycle to daqp's iteration limit (10⁴
 # iterations, ≈ 0.12 s) where a fresh daqp.solve of the same problem takes ≈ 60. So the workspace
 # attempt gets a smaller limit (its failures fall through to the fresh cold solve), and a
-# workspace whose failures a fresh solve rescued this many times in a row is no longer used.
+# workspace whose failures a fresh solve rescued this many times in a row is no longer used (the
+# warm-started first attempt is then a fresh daqp.solve, with the same limit).
 WORKSPACE_ITER_LIMIT = 1000
 WORKSPACE_MAX_FAILURES = 3
 _ACTIVE, _LOWER = 1, 2
@@ -530,7 +531,8 @@ class Statics:
         posture with this contact set) is factored once, not at every solve."""
         key = (H.shape[0], AC.shape[0])
         if self._daqp_stale.get(key, 0) >= WORKSPACE_MAX_FAILURES:
-            return daqp.solve(H, np.zeros(H.shape[0]), AC, bu, bl, sense)
+            # a warm active set can cycle too (seen once on the same walk): capped as well
+            return daqp.solve(H, np.zeros(H.shape[0]), AC, bu, bl, sense, iter_limit=WORKSPACE_ITER_LIMIT)
         model = self._daqp_models.get(key)
         if model is None or not np.array_equal(model[1], np.diag(H)):
             d = daqp.Model()
