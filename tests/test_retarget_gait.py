@@ -341,8 +341,23 @@ def test_real_run_is_tracked_through_its_flights(run):
 
 def test_real_run_joint_angles_against_opensim(run):
     s = run.summary()
-    assert s["hip_flexion_rmse_deg"] < 5.0 and s["knee_rmse_deg"] < 5.0 and s["ankle_rmse_deg"] < 6.5
+    assert s["hip_flexion_rmse_deg"] < 5.0 and s["knee_rmse_deg"] < 5.0 and s["ankle_rmse_deg"] < 5.0
     assert abs(s["knee_offset_deg"]) < 5.0
+
+
+def test_a_runners_foot_frame_is_levelled_where_the_foot_stands_flat(model):
+    """Hamner's midfoot markers sit lower on the foot than the model's landmarks: in flat stance
+    the markers' heel-to-midfoot axis points 6-7° down where the model's points 2° up. The tilt
+    is measured there and taken out (about the foot's lateral axis); the walks' small tilts are
+    left as they are (the run's joint angles against its IK: `test_real_run_joint_angles_against_opensim`)."""
+    run = prepare(read_clip(RUN), load_mapping(MAP), model, model.standing_posture(), RetargetOptions(grf=str(RUN_GRF)))
+    off = prepare(read_clip(RUN), load_mapping(MAP), model, model.standing_posture(),
+                  RetargetOptions(grf=str(RUN_GRF), foot_level=False))
+    for s in ("r", "l"):
+        assert 7.0 < run.foot_level_deg[s] < 13.0 and off.foot_level_deg[s] == 0.0
+    np.testing.assert_allclose(run.pelvis_pos, off.pelvis_pos, atol=1e-9)  # only the feet change
+    walk = prepare(read_clip(WALK), load_mapping(MAP), model, model.standing_posture(), RetargetOptions(grf=str(WALK_GRF)))
+    assert all(walk.foot_level_deg[s] == 0.0 for s in ("r", "l"))
 
 
 def test_muscle_criterion_gets_the_demand_of_the_motion(model):

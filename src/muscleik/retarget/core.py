@@ -66,6 +66,7 @@ class RetargetOptions:
     residual_force: float = 1.0  # N and N·m: root residuals priced like OpenSim's 1 N actuators
     reference: str | None = None  # OpenSim IK .mot of the same clip: joint-angle comparison
     knee_clusters: bool = True  # the map's thigh and shank clusters set the knee near extension
+    foot_level: bool = True  # the foot frames' tilt measured where the foot stands flat (see `leg_foot_level`)
     video: bool = True
     # "predictive": each frame starts from a predicted posture (see `track_goals`); "stepwise":
     # every frame reached from the last by small intermediate goals (slower; the reference path)
@@ -103,6 +104,7 @@ class Prepared:
     plates: object = None  # ForcePlates at the clip's frames in the model world (overground frame)
     knee: dict = field(default_factory=dict)  # knee targets from the clusters (see `leg_knee_targets`)
     pelvis_shift: np.ndarray | None = None  # (T, 3) m: the pelvis targets minus the markers' (knee targets)
+    foot_level_deg: dict = field(default_factory=dict)  # side -> tilt correction of the foot frame (see `leg_foot_level`)
 
     @property
     def flight(self) -> np.ndarray:
@@ -224,11 +226,26 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
             plates = ForcePlates(plates.source, plates.times, tuple(
                 Plate(pl.name, pl.force, pl.point - shift, pl.torque) for pl in plates.plates))
 
+    # the foot frames' tilt: the markers' place on the foot (how high the midfoot markers sit
+    # above the heel marker) tilts the frame; it is measured where the foot stands flat and
+    # corrected as the pelvis frame is (see `leg_foot_level`)
+    foot_fix = {side: np.eye(3) for side in SIDES}
+    if opts.fit and opts.foot_level:
+        for side in SIDES:
+            foot_fix[side] = leg_foot_level(mapping, side, P, Rw, L, stance.contact[side], up)
+
+    def fixed(spec, Rc):
+        if spec is mapping.pelvis:
+            return Rc @ fix
+        for side in SIDES:
+            if spec is mapping.feet[side].frame:
+                return Rc @ foot_fix[side]
+        return Rc
+
     def transfer(spec, body):
         """Clip frame per frame composed with the model's constant frame->body transform."""
         Oc, Rc = build_frames(spec, P, Rw, up)
-        if spec is mapping.pelvis:
-            Rc = Rc @ fix
+        Rc = fixed(spec, Rc)
         Om_, Rm_ = build_frames(spec, L, {j: np.eye(3) for j in rots}, up)
         t = Rm_.T @ (st.body_pos[body] - Om_)
         U = Rm_.T @ st.body_mat[body]
@@ -274,14 +291,59 @@ def prepare(clip: Clip, mapping: Mapping, model: Model, q_ref: np.ndarray | None
                 Rc, Rm_ = np.broadcast_to(np.eye(3), (clip.n_frames, 3, 3)), np.eye(3)
             else:
                 _, Rc = build_frames(spec, P, Rw, up)
-                if spec is mapping.pelvis:
-                    Rc = Rc @ fix
+                Rc = fixed(spec, Rc)
                 _, Rm_ = build_frames(spec, L, {j: np.eye(3) for j in rots}, up)
             off = Rm_.T @ (st.body_pos[sp.body] - L[sp.point])
             soft[sp.body] = P[sp.point] + Rc @ off + (shift[sp.frame[-1]] if sp.frame.startswith("foot_") else 0.0)
 
     return Prepared(clip, mapping, clip.times, pelvis_pos, pelvis_mat, toes, soft, P, stance.contact, held, filled,
-                    clip.units, s, ratios, stance.source, stance.belt_velocity, plates, knee, pelvis_pos - pelvis_markers)
+                    clip.units, s, ratios, stance.source, stance.belt_velocity, plates, knee, pelvis_pos - pelvis_markers,
+                    {side: float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))) for side, R in foot_fix.items()})
+
+
+FOOT_FLAT_M = 0.02  # m: a stance foot stands flat where its heel and toe markers are both this close to their lows
+FOOT_LOW_PERCENTILE = 10  # a marker's low: this percentile of its stance heights (the heel's lowest is at
+# heel strike, the toe's at push-off: the two minima are not in one frame)
+FOOT_FLAT_FRAMES = 5  # fewer flat frames than this: the foot frame is left as the markers build it
+FOOT_LEVEL_MAX_DEG = 20.0  # a larger tilt is not a marker placement: left uncorrected
+# a smaller tilt is left uncorrected: on the two walks (tilts 2-4°) correcting it made the knee and
+# ankle worse (walk knee 4.7 -> 5.6°, ankle 4.3 -> 5.1°); on the run (8-10°) it took the ankle
+# from 5.5 to 3.5°. A threshold resting on these three clips.
+FOOT_LEVEL_MIN_DEG = 6.0
+
+
+def leg_foot_level(mapping: Mapping, side: str, P: dict, Rw: dict, L: dict, contact: np.ndarray,
+                   up: np.ndarray) -> np.ndarray:
+    """Constant rotation `fix` (3, 3) of one foot's clip frame (frame -> frame·fix) that makes it
+    stand as the model's foot stands where the subject's foot is flat on the floor: stance frames
+    whose heel and toe markers are both within FOOT_FLAT_M of their lows (FOOT_LOW_PERCENTILE). Only
+    the tilt is corrected (the smallest rotation taking the model's up direction, in the frame,
+    to the clip's median one): the foot's heading is the subject's. The frame's axis from the heel
+    to the midfoot markers tilts as the markers sit on the foot; on Hamner's runner it points 6-7°
+    down in flat stance where the model's landmarks point 2° up, which left the ankle 8-10° too
+    dorsiflexed in mid-stance. Identity when the clip has too few flat frames or the tilt is below
+    FOOT_LEVEL_MIN_DEG or above FOOT_LEVEL_MAX_DEG (then it is not a placement)."""
+    f = mapping.feet[side]
+    if f.frame.rotation or f.heel not in P or f.toe not in P or contact.sum() < FOOT_FLAT_FRAMES:
+        return np.eye(3)
+    hz, tz = P[f.heel][:, 2], P[f.toe][:, 2]
+    low = lambda z: np.percentile(z[contact], FOOT_LOW_PERCENTILE) + FOOT_FLAT_M  # noqa: E731
+    flat = contact & (hz < low(hz)) & (tz < low(tz))
+    if flat.sum() < FOOT_FLAT_FRAMES:
+        return np.eye(3)
+    _, Rc = build_frames(f.frame, {n: p[flat] for n, p in P.items()}, {j: R[flat] for j, R in Rw.items()}, up)
+    _, Rm = build_frames(f.frame, L, None, up)
+    uc = np.median(np.einsum("tji,j->ti", Rc, up), axis=0)
+    uc /= np.linalg.norm(uc)
+    um = Rm.T @ up
+    axis = np.cross(um, uc)
+    sn, cs = float(np.linalg.norm(axis)), float(um @ uc)
+    angle = math.atan2(sn, cs)
+    if sn < 1e-12 or not FOOT_LEVEL_MIN_DEG <= math.degrees(angle) <= FOOT_LEVEL_MAX_DEG:
+        return np.eye(3)
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(axis / sn * angle).as_matrix()
 
 
 # The clip's most extended leg (heel strike in walking, knee nearly straight) is made this
