@@ -341,6 +341,7 @@ def test_real_run_is_tracked_through_its_flights(run):
 
 def test_real_run_joint_angles_against_opensim(run):
     s = run.summary()
+    assert all(7.0 < s["foot_level_deg"][side] < 13.0 for side in ("r", "l"))  # the run's feet are levelled
     assert s["hip_flexion_rmse_deg"] < 5.0 and s["knee_rmse_deg"] < 5.0 and s["ankle_rmse_deg"] < 5.0
     assert abs(s["knee_offset_deg"]) < 5.0
 

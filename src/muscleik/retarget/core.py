@@ -319,7 +319,7 @@ def leg_foot_level(mapping: Mapping, side: str, P: dict, Rw: dict, L: dict, cont
     whose heel and toe markers are both within FOOT_FLAT_M of their lows (FOOT_LOW_PERCENTILE). Only
     the tilt is corrected (the smallest rotation taking the model's up direction, in the frame,
     to the clip's median one): the foot's heading is the subject's. The frame's axis from the heel
-    to the midfoot markers tilts as the markers sit on the foot; on Hamner's runner it points 6-7°
+    to the midfoot markers tilts as the markers sit on the foot; on Hamner's runner it points 6-8°
     down in flat stance where the model's landmarks point 2° up, which left the ankle 8-10° too
     dorsiflexed in mid-stance. Identity when the clip has too few flat frames or the tilt is below
     FOOT_LEVEL_MIN_DEG or above FOOT_LEVEL_MAX_DEG (then it is not a placement)."""
@@ -777,6 +777,8 @@ class RetargetResult:
                 out["residual_retried_frames"] = int(d.residual_retried.sum())
         if p.knee:
             out["knee_targets"] = p.knee
+        if p.foot_level_deg:
+            out["foot_level_deg"] = dict(p.foot_level_deg)  # per side, the foot frame's tilt taken out
         implied = knee_vs_markers(self.model, p, self.q, self.q_ref)
         if implied:
             out.update(implied)
