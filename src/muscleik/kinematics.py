@@ -179,16 +179,33 @@ class KinematicTerms:
         index, without building it. With u = G ν, Σ_j u_j ∂J_j/∂q_i = ω_i × Σ_{j: i anc j} u_j J_j
         + (Σ_{j strict anc i} u_j ω_j) × J_i."""
         J = self.J_points if points is None else self.J_points[points]
+        P, _, nv = J.shape
         u = self.G @ nu
-        anc = self.anc
+        anc_t, strict = _ancestry_weights(self.anc)
         a = self.axes
-        S1 = (J * u) @ anc.T.astype(float)  # (P', 3, nv): Σ_j anc[i, j] u_j J_j
-        S2 = (a * u) @ (anc & ~anc.T).astype(float)  # (3, nv): Σ_j strict anc[j, i] u_j ω_j
+        # The (P', 3) leading axes flattened: one matrix product each, not P'·3 small ones.
+        S1 = ((J * u).reshape(3 * P, nv) @ anc_t).reshape(P, 3, nv)  # Σ_j anc[i, j] u_j J_j
+        S2 = (a * u) @ strict  # (3, nv): Σ_j strict anc[j, i] u_j ω_j
         Z = np.empty_like(S1)
         Z[:, 0] = a[1] * S1[:, 2] - a[2] * S1[:, 1] + S2[1] * J[:, 2] - S2[2] * J[:, 1]
         Z[:, 1] = a[2] * S1[:, 0] - a[0] * S1[:, 2] + S2[2] * J[:, 0] - S2[0] * J[:, 2]
         Z[:, 2] = a[0] * S1[:, 1] - a[1] * S1[:, 0] + S2[0] * J[:, 1] - S2[1] * J[:, 0]
-        return Z @ self.G + (J @ self.curvature) * nu
+        n = self.G.shape[1]
+        Jf = J.reshape(3 * P, nv)
+        return ((Z.reshape(3 * P, nv) @ self.G) + (Jf @ self.curvature) * nu).reshape(P, 3, n)
+
+
+_ANCESTRY_WEIGHTS: dict[int, tuple] = {}
+
+
+def _ancestry_weights(anc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ancᵀ, strict ancestry anc ∧ ¬ancᵀ) as float matrices, made once per model's ancestry
+    array (the dict keeps the array itself, so its id cannot be reused while cached)."""
+    hit = _ANCESTRY_WEIGHTS.get(id(anc))
+    if hit is None or hit[0] is not anc:
+        hit = (anc, np.ascontiguousarray(anc.T, dtype=float), (anc & ~anc.T).astype(float))
+        _ANCESTRY_WEIGHTS[id(anc)] = hit
+    return hit[1], hit[2]
 
 
 def _moments(J: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

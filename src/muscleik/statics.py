@@ -133,6 +133,15 @@ class ProblemDerivatives:
     _contact_dJ: np.ndarray | None = field(default=None, repr=False)
 
     @property
+    def columns(self):
+        """`coords` as an index: a slice when they are contiguous (numpy copies nothing then),
+        else the list."""
+        c = self.coords
+        if len(c) and c[-1] - c[0] + 1 == len(c) and all(b - a == 1 for a, b in zip(c, c[1:])):
+            return slice(c[0], c[-1] + 1)
+        return c
+
+    @property
     def length_hessian(self) -> np.ndarray:
         """(muscles, n, n) ∂²L/∂θ², dense."""
         return self.muscle_hessians.dense()
@@ -174,7 +183,7 @@ class ProblemDerivatives:
             # Σ_p F_p·∂J_p/∂θ with the points' forces F = D β: the generalised force's stiffness
             F = v[nm:nm + 4 * k].reshape(k, 4) @ self.friction_basis.T  # (k', 3) point forces
             Hv = Hv - self.kinematics.force_stiffness(F, self.points)
-        out[:, :n] = -Hv[:, self.coords].T
+        out[:, :n] = -Hv[:, self.columns].T
         return out
 
     def nu_dA(self, nu: np.ndarray) -> np.ndarray:
@@ -185,10 +194,13 @@ class ProblemDerivatives:
         k = len(self.points)
         out = np.zeros((len(self.coords), len(self.x)))
         # Σ_a ν_a ∂²L_i/∂θ_a∂θ_c = (∂²L_i ν)_c: the Hessians are symmetric
-        out[:, :nm] = -self.muscle_hessians.apply(nu[:n])[:, self.coords].T
+        cols = self.columns
+        out[:, :nm] = -self.muscle_hessians.apply(nu[:n])[:, cols].T
         if k:
-            nJ = self.kinematics.contracted_point_derivatives(nu[:n], self.points)[..., self.coords]  # (k', 3, nc)
-            out[:, nm:nm + 4 * k] = (nJ.transpose(2, 0, 1) @ self.friction_basis).reshape(-1, 4 * k)
+            nJ = self.kinematics.contracted_point_derivatives(nu[:n], self.points)[..., cols]  # (k', 3, nc)
+            nc = nJ.shape[2]
+            # one (nc·k', 3) × (3, 4) product
+            out[:, nm:nm + 4 * k] = (nJ.transpose(2, 0, 1).reshape(nc * k, 3) @ self.friction_basis).reshape(nc, 4 * k)
         return out
 
     def multipliers(self) -> np.ndarray:
@@ -269,7 +281,7 @@ class Statics:
         self._is_heel = np.array([c.kind == "heel" for c in model.contacts], bool)
         self._warm: tuple | None = None  # (key, sense)
         self._H = None  # ((nx, nm), diagonal, dense) of the last problem size
-        self._daqp_models: dict = {}  # (unknowns, rows) -> (daqp workspace, its Hessian diagonal)
+        self._daqp_models: dict = {}  # (unknowns, rows) -> (daqp workspace, its Hessian diagonal, the Hessian array)
         self._daqp_stale: dict = {}  # (unknowns, rows) -> workspace failures in a row that a fresh solve rescued
         self._daqp_workspace_failed = None
         self._setup_branches()
@@ -398,6 +410,12 @@ class Statics:
             h[nx - 3:] = 1.0 / wm**2
         return h
 
+    def _cost_weights(self, nx: int, nm: int, residual_weight: tuple | None = None) -> np.ndarray:
+        """`_hessian`, the copy the last solve made when it is of this size (read only)."""
+        if self._H is not None and self._H[0] == (nx, nm, residual_weight):
+            return self._H[1]
+        return self._hessian(nx, nm, residual_weight)
+
     def _residual_weights(self, residual_weight) -> tuple | None:
         if residual_weight is None:
             return None
@@ -445,7 +463,7 @@ class Statics:
         if warm and self._warm is not None and self._warm[0] == key and len(self._warm[1]) == len(sense):
             sense[:nx] = self._warm[1][:nx]
             sense[nx + ne:] = self._warm[1][nx + ne:]
-        bounds_ok = np.all(lower <= upper + 1e-9) and np.all(dvec >= -1e-9)
+        bounds_ok = bool((lower <= upper + 1e-9).all()) and bool((dvec >= -1e-9).all())
         if len(dvec):
             AC = np.vstack([A, C])
             bu = np.concatenate([upper, b, dvec])
@@ -496,8 +514,9 @@ class Statics:
         new_sense = sense.copy()
         tol = 1e-9
         fin_lo, fin_up = np.isfinite(lower), np.isfinite(upper)
-        at_lo = fin_lo & (np.abs(x - np.where(fin_lo, lower, 0)) <= tol * np.maximum(1, np.abs(np.where(fin_lo, lower, 0))))
-        at_up = fin_up & (np.abs(x - np.where(fin_up, upper, 0)) <= tol * np.maximum(1, np.abs(np.where(fin_up, upper, 0)))) & ~at_lo
+        lo0, up0 = np.where(fin_lo, lower, 0.0), np.where(fin_up, upper, 0.0)
+        at_lo = fin_lo & (np.abs(x - lo0) <= tol * np.maximum(1.0, np.abs(lo0)))
+        at_up = fin_up & (np.abs(x - up0) <= tol * np.maximum(1.0, np.abs(up0))) & ~at_lo
         new_sense[:nx] = 0
         new_sense[:nx][at_lo] = _ACTIVE | _LOWER
         new_sense[:nx][at_up] = _ACTIVE
@@ -534,7 +553,7 @@ class Statics:
             # a warm active set can cycle too (seen once on the same walk): capped as well
             return daqp.solve(H, np.zeros(H.shape[0]), AC, bu, bl, sense, iter_limit=WORKSPACE_ITER_LIMIT)
         model = self._daqp_models.get(key)
-        if model is None or not np.array_equal(model[1], np.diag(H)):
+        if model is None or (model[2] is not H and not np.array_equal(model[1], np.diag(H))):
             d = daqp.Model()
             settings = dict(d.settings)
             settings["iter_limit"] = WORKSPACE_ITER_LIMIT
@@ -542,7 +561,7 @@ class Statics:
             flag, _ = d.setup(H, np.zeros(H.shape[0]), AC, bu, bl, sense.copy())
             if flag < 0:
                 return daqp.solve(H, np.zeros(H.shape[0]), AC, bu, bl, sense)
-            self._daqp_models[key] = model = (d, np.diag(H).copy())
+            self._daqp_models[key] = model = (d, np.diag(H).copy(), H)
         else:
             model[0].update(A=AC, bupper=bu, blower=bl, sense=sense.copy())
         out = model[0].solve()
@@ -719,7 +738,7 @@ class Statics:
         if st is None:
             st = m.evaluate(q)
         mask = res.contact_mask
-        if res.system is not None and np.array_equal(res.system[0], st.q):
+        if res.system is not None and (res.system[0] is st.q or np.array_equal(res.system[0], st.q)):
             _, A, b, C, dvec = res.system  # the problem as the solve built it at this posture
             nm = len(m.muscle_names)
         else:
@@ -727,8 +746,9 @@ class Statics:
             C, dvec = self._ineq(st, mask, A.shape[1], nm)
         nx = A.shape[1]
         act = (res.sense[nx + A.shape[0]:] & _ACTIVE).astype(bool) if len(dvec) else np.zeros(0, bool)
-        A = np.vstack([A, C[act]])
-        b = np.concatenate([b, dvec[act]])
+        if act.any():
+            A = np.vstack([A, C[act]])
+            b = np.concatenate([b, dvec[act]])
         fixed = np.zeros(nx, bool)
         fixed[: nm] = res.active_lower | res.active_upper
         if self.ground == "contact":
@@ -738,8 +758,9 @@ class Statics:
         if self.ground == "contact":
             at_lower[nm:] = fixed[nm:]
         if coords is None:
-            coords = np.arange(3 if m.has_root else 0, m.n)
-        coords = [int(c) for c in coords]
+            coords = list(range(3 if m.has_root else 0, m.n))
+        else:
+            coords = [int(c) for c in coords]
         if method != "finite_differences" and self._analytic():
             return self._analytic_derivatives(q, res, st, coords, mask, A, b, act, fixed, at_lower, nm)
         col = {c: j for j, c in enumerate(coords)}
@@ -824,7 +845,7 @@ class Statics:
         dbound = np.zeros((nc, nx))
         dbound[:, :nm] = np.where(at_lower[:nm], st.df_min_dL, st.df_max_dL) * -st.B[cs]
         return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
-                                  n_muscles=nm, hessian=self._hessian(nx, nm, res.residual_weight), db=db, dbound=dbound,
+                                  n_muscles=nm, hessian=self._cost_weights(nx, nm, res.residual_weight), db=db, dbound=dbound,
                                   muscle_hessians=H, kinematics=kin, points=pts, friction_basis=self.D)
 
     def effort_gradient(self, q: np.ndarray, res: StaticsResult, st: State | None = None,
