@@ -479,13 +479,20 @@ class Statics:
         # last the same QP in unknowns scaled to unit cost (y = √h x), better conditioned when
         # the weights span many orders of magnitude (root residuals priced like 1 N actuators),
         # where the dual solver was seen to cycle on one exact instance and not on its neighbours.
-        for attempt_sense, settings, scaled in ((sense, {}, False), (cold, {}, False), (cold, {"eps_prox": 1e-6}, False),
-                                                (cold, {}, True)):
+        # The cold attempts run first with daqp's iteration limit cut to WORKSPACE_ITER_LIMIT, then
+        # (only if all three stopped there or failed) again with daqp's own limit: a cycling attempt
+        # (10⁴ iterations, ≈ 0.14 s; seen on whole stretches of a generated squat's dynamics, where
+        # the proximal one also needed 6–10·10³ and the scaled one solved in < 300) costs a tenth,
+        # and every problem the uncapped chain solves is still solved (the same strictly convex QP).
+        capped = {"iter_limit": WORKSPACE_ITER_LIMIT}
+        chain = ((cold, {}, False), (cold, {"eps_prox": 1e-6}, False), (cold, {}, True))
+        for attempt_sense, settings, scaled in (((sense, {}, False),)
+                                                + tuple((a, {**st_, **capped}, sc_) for a, st_, sc_ in chain) + chain):
             if scaled:
                 sc = 1.0 / np.sqrt(h)
                 y, fval, flag, info = daqp.solve(np.eye(nx), np.zeros(nx), AC * sc,
                                                  np.concatenate([upper / sc, bu[nx:]]),
-                                                 np.concatenate([lower / sc, bl[nx:]]), attempt_sense.copy())
+                                                 np.concatenate([lower / sc, bl[nx:]]), attempt_sense.copy(), **settings)
                 x = y * sc
             elif attempt_sense is sense and not settings:
                 x, fval, flag, info = self._daqp_warm(H, AC, bu, bl, sense)
