@@ -373,3 +373,55 @@ def test_bad_loads(model, pushed):
     bad[5, 0, 1] = np.nan
     with pytest.raises(dyn.DynamicsError, match="point is not finite"):
         dyn.external_generalised(model, mo, np.full((T, 1), model.m.body("calcn_r").id), bad, Fs[:, None], Ts[:, None])
+
+
+def _slow_squat_statics(model, frames: int, cap: int | None, monkeypatch):
+    """Statics with demand and 1 N root residuals along a slow squat (100 Hz), frame by frame as
+    dynamic_statics solves them: (forces (frames, m), residual forces (frames, 3), daqp iterations
+    of its cold attempts in all). `cap`: the attempts' iteration cap (None: the default)."""
+    import daqp
+
+    import muscleik.statics as S
+
+    if cap is not None:
+        monkeypatch.setattr(S, "WORKSPACE_ITER_LIMIT", cap)
+    iters = [0]
+    real = daqp.solve
+
+    def counted(*a, **k):
+        out = real(*a, **k)
+        iters[0] += out[3]["iterations"]
+        return out
+
+    monkeypatch.setattr(S.daqp, "solve", counted)
+    q0, q1 = model.standing_posture(), model.squat_posture(0.10)
+    qs = []
+    for k in range(200):
+        u = 0.5 - 0.5 * np.cos(2 * np.pi * k / 199)
+        q = model.integrate(q0, model.difference(q1, q0) * u)
+        q[2] += max(0.0, -model.evaluate(q).contact_pos[:, 2].min())
+        qs.append(q)
+    mo, D = dyn.demand(model, np.array(qs), 100.0, 6.0)
+    st_ = S.Statics(model, "contact")
+    w = 1.0 / float(model.muscle.f0.max())
+    forces, rf = [], []
+    for k in range(frames):
+        st = model.evaluate(mo.q[k])
+        res = st_.solve(st, st_.contact_mask(st), demand=D[k], residual_weight=(w, w))
+        assert res.feasible, res.status
+        forces.append(res.forces)
+        rf.append(res.residual_force)
+    monkeypatch.undo()
+    return np.array(forces), np.array(rf), iters[0]
+
+
+def test_statics_attempts_do_not_spend_daqp_iteration_limits(model, monkeypatch):
+    """On a slow squat's dynamics (frames 5–12 here) daqp's cold and proximal attempts cycled to
+    its 10⁴-iteration limit (the scaled attempt then solved in < 400): capped first, the chain
+    gives the same forces in a fraction of the iterations (counted, not timed). Oracle: the chain
+    with daqp's own limit everywhere (the behaviour before the cap)."""
+    f_cap, r_cap, n_cap = _slow_squat_statics(model, 15, None, monkeypatch)
+    f_old, r_old, n_old = _slow_squat_statics(model, 15, 10_000, monkeypatch)
+    np.testing.assert_allclose(f_cap, f_old, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(r_cap, r_old, rtol=0, atol=1e-6)
+    assert n_cap < 0.25 * n_old, (n_cap, n_old)

@@ -44,7 +44,8 @@ _EQ = 5  # daqp sense: equality
 # iterations, ≈ 0.12 s) where a fresh daqp.solve of the same problem takes ≈ 60. So the workspace
 # attempt gets a smaller limit (its failures fall through to the fresh cold solve), and a
 # workspace whose failures a fresh solve rescued this many times in a row is no longer used (the
-# warm-started first attempt is then a fresh daqp.solve, with the same limit).
+# warm-started first attempt is then a fresh daqp.solve, with the same limit). The cold attempts
+# run with the same limit first, and uncapped only when all of them stopped (see `Statics.solve`).
 WORKSPACE_ITER_LIMIT = 1000
 WORKSPACE_MAX_FAILURES = 3
 _ACTIVE, _LOWER = 1, 2
