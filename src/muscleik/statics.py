@@ -60,6 +60,26 @@ def pyramid_basis(mu: float = FRICTION) -> np.ndarray:
     return np.array([[mu, -mu, 0.0, 0.0], [0.0, 0.0, mu, -mu], [1.0, 1.0, 1.0, 1.0]])
 
 
+ACTIVE_SET_TOL = 1e-9  # relative: bound, row and multiplier-sign violations a warm active set may have to be accepted
+
+
+@dataclass(frozen=True)
+class ActiveSetSolution:
+    """A statics solution on a known active set, with the factorisation its KKT system had:
+    reused by the sensitivity, whose KKT matrix is the same."""
+
+    q: np.ndarray  # the posture it was solved at
+    x: np.ndarray
+    lam: np.ndarray  # in daqp's layout: bounds, equality rows, inequality rows
+    fixed: np.ndarray  # (nx,) bool: unknowns at a bound
+    act: np.ndarray  # (inequality rows,) bool: active ones
+    A: np.ndarray  # equality rows then the active inequality rows
+    b: np.ndarray
+    cho: np.ndarray  # lower Cholesky factor of S = A_F H_F⁻¹ A_Fᵀ
+    AfH: np.ndarray  # A_F H_F⁻¹
+    Af: np.ndarray
+
+
 @dataclass
 class StaticsResult:
     """Solution of one static optimisation. Forces in N, residuals in N or N·m."""
@@ -88,6 +108,7 @@ class StaticsResult:
     demand: np.ndarray | None = None
     residual_weight: tuple | None = None
     system: tuple | None = None  # (q, A, b, C, d) the problem was built from, reused by `problem_derivatives`
+    kkt: ActiveSetSolution | None = None  # the active-set factorisation, when the solve made one
 
     def grf_vertical(self, model: Model) -> dict[str, float]:
         out = {}
@@ -131,6 +152,7 @@ class ProblemDerivatives:
     kinematics: KinematicTerms | None = None  # the contact Jacobians' derivatives, contracted on demand
     points: np.ndarray | None = None  # (k',) contact points with pyramid columns, in column order
     friction_basis: np.ndarray | None = None  # (3, 4) pyramid edges D
+    factor: ActiveSetSolution | None = None  # the statics' KKT factorisation, when it is this system's
     _contact_dJ: np.ndarray | None = field(default=None, repr=False)
 
     @property
@@ -226,11 +248,14 @@ class ProblemDerivatives:
         dxX = self.dbound[:, fixed]  # (nc, nfixed)
         r2 = self.db - self.dA_x() - dxX @ A[:, fixed].T  # (nc, rows)
         try:
-            Af = A[:, free]
-            AfH = Af * hinv
-            cho, info = scipy.linalg.lapack.dpotrf(AfH @ Af.T, lower=1)
-            if info != 0:
-                raise np.linalg.LinAlgError("Schur complement not positive definite")
+            if self.factor is not None:  # the statics' own factorisation of this active set
+                cho, AfH, Af = self.factor.cho, self.factor.AfH, self.factor.Af
+            else:
+                Af = A[:, free]
+                AfH = Af * hinv
+                cho, info = scipy.linalg.lapack.dpotrf(AfH @ Af.T, lower=1)
+                if info != 0:
+                    raise np.linalg.LinAlgError("Schur complement not positive definite")
             if nu is None:
                 nu = -scipy.linalg.lapack.dpotrs(cho, Af @ x[free], lower=1)[0]
             r1 = -self.nu_dA(nu)[:, free]  # (nc, nf)
@@ -475,6 +500,13 @@ class Statics:
         cold[:nx] = 0
         cold[nx + ne:] = 0
         ok = False
+        kkt = None
+        if warm and bounds_ok and sense[:nx].any() and self.ground == "contact":
+            kkt = self._on_active_set(st.q, A, b, C, dvec, lower, upper, h, sense, nx, ne)
+        if kkt is not None:
+            x, lam = kkt.x, kkt.lam
+            residual = float(np.abs(A @ x - b).max())
+            ok = True
         # Warm start first; then cold; then daqp's proximal-point iterations, which cope with the
         # near-degenerate problems (many contact edges) where the plain dual active set stalls;
         # last the same QP in unknowns scaled to unit cost (y = √h x), better conditioned when
@@ -487,8 +519,8 @@ class Statics:
         # and every problem the uncapped chain solves is still solved (the same strictly convex QP).
         capped = {"iter_limit": WORKSPACE_ITER_LIMIT}
         chain = ((cold, {}, False), (cold, {"eps_prox": 1e-6}, False), (cold, {}, True))
-        for attempt_sense, settings, scaled in (((sense, {}, False),)
-                                                + tuple((a, {**st_, **capped}, sc_) for a, st_, sc_ in chain) + chain):
+        attempts = () if ok else (((sense, {}, False),) + tuple((a, {**st_, **capped}, sc_) for a, st_, sc_ in chain) + chain)
+        for attempt_sense, settings, scaled in attempts:
             if scaled:
                 sc = 1.0 / np.sqrt(h)
                 y, fval, flag, info = daqp.solve(np.eye(nx), np.zeros(nx), AC * sc,
@@ -518,7 +550,8 @@ class Statics:
         if not ok:
             self._warm = None
             return self._infeasible(st, mask, A, b, lower, upper, rows, nm, ms, flag)
-        lam = np.asarray(info["lam"])
+        if kkt is None:
+            lam = np.asarray(info["lam"])
         new_sense = sense.copy()
         tol = 1e-9
         fin_lo, fin_up = np.isfinite(lower), np.isfinite(upper)
@@ -531,6 +564,8 @@ class Statics:
         if len(dvec):
             new_sense[nx + ne:] = np.where(np.abs(C @ x - dvec) <= 1e-7 * np.maximum(1, np.abs(dvec)), _ACTIVE, 0)
         self._warm = (key, new_sense)
+        if kkt is not None and not np.array_equal(new_sense, sense):
+            kkt = None  # a free unknown ended on its bound: the factorisation is not that of the result's active set
         res_f, res_m = np.zeros(3), np.zeros(3)
         nr = m.n_root if rw is not None else 0
         if rw is not None:
@@ -551,7 +586,7 @@ class Statics:
                              active_lower=at_lo[:nm], active_upper=at_up[:nm], solve_ms=ms,
                              cost=float(0.5 * np.sum(h * x * x)), residual_force=res_f, residual_moment=res_m,
                              x=x, multipliers=lam, sense=new_sense, demand=demand, residual_weight=rw,
-                             system=(st.q, A, b, C, dvec))
+                             system=(st.q, A, b, C, dvec), kkt=kkt)
 
     def _daqp_warm(self, H, AC, bu, bl, sense):
         """daqp on a workspace kept per problem size: the Hessian (the same diagonal for every
@@ -577,6 +612,68 @@ class Statics:
         if out[2] == 1:
             self._daqp_stale[key] = 0
         return out
+
+    def _on_active_set(self, q, A, b, C, dvec, lower, upper, h, sense, nx, ne) -> "ActiveSetSolution | None":
+        """The QP's solution if the warm-start active set (`sense`) is optimal, else None.
+
+        With the unknowns at their bounds and the active inequality rows fixed, the QP is an
+        equality-constrained least-norm problem: x_F = −H_F⁻¹ Ãᵀ_F ν with S ν = −(b̃ − Ã_X x_X),
+        S = Ã_F H_F⁻¹ Ãᵀ_F (rows × rows, Cholesky). Its KKT conditions — the free unknowns
+        within their bounds, the other inequality rows met, every bound's and active row's
+        multiplier of the right sign — are sufficient for this convex QP, so when they hold
+        (to `ACTIVE_SET_TOL`) this is the optimum the active-set solver would reach in one
+        iteration, at a fraction of its setup cost (a dense factorisation of the whole
+        Hessian). Along a path of postures the active set rarely changes from one to the next;
+        when it does, or S is singular, daqp solves the problem."""
+        act_lo = (sense[:nx] & _ACTIVE).astype(bool) & (sense[:nx] & _LOWER).astype(bool)
+        fixed = (sense[:nx] & _ACTIVE).astype(bool)
+        act = (sense[nx + ne:] & _ACTIVE).astype(bool)
+        free = ~fixed
+        xX = np.where(act_lo, lower, upper)[fixed]
+        if not np.isfinite(xX).all():
+            return None
+        Aa = np.vstack([A, C[act]]) if act.any() else A
+        ba = np.concatenate([b, dvec[act]]) if act.any() else b
+        Af = Aa[:, free]
+        hinv = 1.0 / h[free]
+        AfH = Af * hinv
+        cho, info = scipy.linalg.lapack.dpotrf(AfH @ Af.T, lower=1)
+        if info != 0:
+            return None
+        r = ba - Aa[:, fixed] @ xX
+        nu = -scipy.linalg.lapack.dpotrs(cho, r, lower=1)[0]
+        x = np.empty(nx)
+        x[free] = -(nu @ AfH)
+        x[fixed] = xX
+        # Two steps of iterative refinement on Ã x = b̃: the normal equations (S = Ã_F H_F⁻¹ Ã_Fᵀ)
+        # lose digits, and without them the equilibrium was met only to ≈ 1e-9 relative (daqp:
+        # 1e-16), enough to move the IK's squat cycle onto another branch.
+        for _ in range(2):
+            e = ba - Aa @ x
+            dnu = -scipy.linalg.lapack.dpotrs(cho, e, lower=1)[0]
+            nu = nu + dnu
+            x[free] -= dnu @ AfH
+        tol = ACTIVE_SET_TOL
+        xf, lo, up = x[free], lower[free], upper[free]
+        if ((lo - xf) > -tol * np.maximum(1.0, np.abs(lo))).any() or ((xf - up) > -tol * np.maximum(1.0, np.abs(up))).any():
+            return None
+        if len(dvec) and (~act).any():
+            d_in = dvec[~act]
+            if ((C[~act] @ x - d_in) > -tol * np.maximum(1.0, np.abs(d_in))).any():
+                return None
+        g = h * x + nu @ Aa  # at the optimum g + λ = 0 with λ ≤ 0 at a lower bound, ≥ 0 at an upper one
+        gX = g[fixed]
+        scale = tol * max(1.0, float(np.abs(g).max()))
+        if (np.where(act_lo[fixed], -gX, gX) > -scale).any():
+            return None
+        ne_act = len(b)
+        if (nu[ne_act:] < scale).any():
+            return None
+        lam = np.zeros(len(sense))
+        lam[:nx][fixed] = -gX
+        lam[nx:nx + ne] = nu[:ne]
+        lam[nx + ne:][act] = nu[ne:]
+        return ActiveSetSolution(q, x, lam, fixed, act, Aa, ba, cho, AfH, Af)
 
     def _infeasible(self, st, mask, A, b, lower, upper, rows, nm, ms, flag) -> StaticsResult:
         """Least-squares relaxation: which DOFs the muscles (and ground) cannot hold, by how much."""
@@ -746,15 +843,20 @@ class Statics:
         if st is None:
             st = m.evaluate(q)
         mask = res.contact_mask
-        if res.system is not None and (res.system[0] is st.q or np.array_equal(res.system[0], st.q)):
-            _, A, b, C, dvec = res.system  # the problem as the solve built it at this posture
-            nm = len(m.muscle_names)
+        nm = len(m.muscle_names)
+        own = res.kkt is not None and (res.kkt.q is st.q or np.array_equal(res.kkt.q, st.q))
+        if own:
+            A, b, act = res.kkt.A, res.kkt.b, res.kkt.act  # the statics' own active system
+            nx = A.shape[1]
         else:
-            A, b, lower, upper, rows, nm = self.problem(st, mask, res.demand, res.residual_weight)
-            C, dvec = self._ineq(st, mask, A.shape[1], nm)
-        nx = A.shape[1]
-        act = (res.sense[nx + A.shape[0]:] & _ACTIVE).astype(bool) if len(dvec) else np.zeros(0, bool)
-        if act.any():
+            if res.system is not None and (res.system[0] is st.q or np.array_equal(res.system[0], st.q)):
+                _, A, b, C, dvec = res.system  # the problem as the solve built it at this posture
+            else:
+                A, b, lower, upper, rows, nm = self.problem(st, mask, res.demand, res.residual_weight)
+                C, dvec = self._ineq(st, mask, A.shape[1], nm)
+            nx = A.shape[1]
+            act = (res.sense[nx + A.shape[0]:] & _ACTIVE).astype(bool) if len(dvec) else np.zeros(0, bool)
+        if not own and act.any():
             A = np.vstack([A, C[act]])
             b = np.concatenate([b, dvec[act]])
         fixed = np.zeros(nx, bool)
@@ -769,8 +871,9 @@ class Statics:
             coords = list(range(3 if m.has_root else 0, m.n))
         else:
             coords = [int(c) for c in coords]
+        factor = res.kkt if own and np.array_equal(res.kkt.fixed, fixed) else None
         if method != "finite_differences" and self._analytic():
-            return self._analytic_derivatives(q, res, st, coords, mask, A, b, act, fixed, at_lower, nm)
+            return self._analytic_derivatives(q, res, st, coords, mask, A, b, act, fixed, at_lower, nm, factor)
         col = {c: j for j, c in enumerate(coords)}
         nc, nr = len(coords), A.shape[0]
         dA_out = np.zeros((nc, nr, nx))
@@ -819,14 +922,14 @@ class Statics:
                     db_out[j] = db
         return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
                                   n_muscles=nm, hessian=self._hessian(nx, nm, res.residual_weight), db=db_out,
-                                  dbound=dbound_out, dA_dense=dA_out)
+                                  dbound=dbound_out, dA_dense=dA_out, factor=factor)
 
     def _analytic(self) -> bool:
         """Closed-form model derivatives apply: fitted paths and the contact ground model (the
         prescribed ground force is a clipped lever rule, differentiated by finite differences)."""
         return self.model.geometry == "fitted" and self.ground == "contact"
 
-    def _analytic_derivatives(self, q, res, st, coords, mask, A, b, act, fixed, at_lower, nm) -> ProblemDerivatives:
+    def _analytic_derivatives(self, q, res, st, coords, mask, A, b, act, fixed, at_lower, nm, factor=None) -> ProblemDerivatives:
         """`problem_derivatives` in closed form from one evaluation (see the class docstring of
         ProblemDerivatives): ∂B/∂θ = −∂²L/∂θ² from the path fit, ∂J_c/∂θ and ∂τ_g/∂θ from the
         chain formulas of muscleik.kinematics, bounds through f_bound'(L)·∂L/∂θ."""
@@ -854,7 +957,8 @@ class Statics:
         dbound[:, :nm] = np.where(at_lower[:nm], st.df_min_dL, st.df_max_dL) * -st.B[cs]
         return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
                                   n_muscles=nm, hessian=self._cost_weights(nx, nm, res.residual_weight), db=db, dbound=dbound,
-                                  muscle_hessians=H, kinematics=kin, points=pts, friction_basis=self.D)
+                                  muscle_hessians=H, kinematics=kin, points=pts, friction_basis=self.D,
+                                  factor=factor)
 
     def effort_gradient(self, q: np.ndarray, res: StaticsResult, st: State | None = None,
                         derivs: ProblemDerivatives | None = None) -> np.ndarray:
