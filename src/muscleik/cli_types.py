@@ -30,36 +30,24 @@ def finite_float(text: str) -> float:
     return _float(text)
 
 
-def positive_float(text: str) -> float:
-    """A finite number > 0."""
-    x = _float(text)
-    if x <= 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return x
+def _bounded(parse, ok, what: str, name: str, doc: str):
+    """A type that parses with `parse` and accepts the values `ok` says yes to; argparse names
+    the type by its `__name__` in its messages."""
+    def check(text: str):
+        x = parse(text)
+        if not ok(x):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return x
+
+    check.__name__ = check.__qualname__ = name
+    check.__doc__ = doc
+    return check
 
 
-def non_negative_float(text: str) -> float:
-    """A finite number >= 0."""
-    x = _float(text)
-    if x < 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return x
-
-
-def positive_int(text: str) -> int:
-    """A whole number >= 1."""
-    n = _int(text)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
-    return n
-
-
-def non_negative_int(text: str) -> int:
-    """A whole number >= 0."""
-    n = _int(text)
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
-    return n
+positive_float = _bounded(_float, lambda x: x > 0, "a number > 0", "positive_float", "A finite number > 0.")
+non_negative_float = _bounded(_float, lambda x: x >= 0, "a number >= 0", "non_negative_float", "A finite number >= 0.")
+positive_int = _bounded(_int, lambda n: n >= 1, "a whole number >= 1", "positive_int", "A whole number >= 1.")
+non_negative_int = _bounded(_int, lambda n: n >= 0, "a whole number >= 0", "non_negative_int", "A whole number >= 0.")
 
 
 def any_int(text: str) -> int:

@@ -212,7 +212,7 @@ def render_postures(runs: dict, path: Path, size=(360, 300)) -> str | None:
     message instead of raising when no OpenGL context is available (plots are still written)."""
     import mujoco
 
-    from muscleik.view import NoRenderer, agg_pyplot, offscreen_renderer
+    from muscleik.view import NoRenderer, agg_pyplot, offscreen_renderer, save_figure, side_camera
 
     first = next(iter(runs.values()))
     try:
@@ -223,11 +223,7 @@ def render_postures(runs: dict, path: Path, size=(360, 300)) -> str | None:
 
     try:
         fig, ax = plt.subplots(len(runs), 3, figsize=(9, 3.2 * len(runs)), squeeze=False)
-        cam = mujoco.MjvCamera()
-        cam.lookat[:] = [0.0, 0.0, 0.55]
-        cam.distance = 2.4
-        cam.azimuth = 90.0  # looking along +y: the body's left side, forward to the right
-        cam.elevation = -5.0
+        cam = side_camera()
         for r, (label, run) in enumerate(runs.items()):
             d = mujoco.MjData(run.model.m)
             picks = [0, len(run.frames) // 2, len(run.frames) - 1]
@@ -238,9 +234,7 @@ def render_postures(runs: dict, path: Path, size=(360, 300)) -> str | None:
                 ax[r, c].imshow(renderer.render())
                 ax[r, c].set_title(f"{label}: frame {k}, heel {1000 * max(run.frames[k].heel.values()):.0f} mm", fontsize=8)
                 ax[r, c].axis("off")
-        fig.tight_layout()
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
+        save_figure(plt, fig, path)
     finally:
         renderer.close()
     return None

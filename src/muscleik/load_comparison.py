@@ -80,7 +80,7 @@ def render_loads(runs: dict, path: Path, size=(300, 380)) -> str | None:
     context is available."""
     import mujoco
 
-    from muscleik.view import NoRenderer, agg_pyplot, offscreen_renderer
+    from muscleik.view import NoRenderer, agg_pyplot, offscreen_renderer, save_figure, side_camera
 
     first = next(iter(runs.values()))
     try:
@@ -95,11 +95,7 @@ def render_loads(runs: dict, path: Path, size=(300, 380)) -> str | None:
         fig, ax = plt.subplots(len(rows), cols, figsize=(2.9 * cols, 3.9 * len(rows)), squeeze=False)
         for a in ax.flat:
             a.axis("off")
-        cam = mujoco.MjvCamera()
-        cam.lookat[:] = [0.05, 0.0, 0.6]
-        cam.distance = 2.3
-        cam.azimuth = 90.0  # looking along +y: the body's left side, forward to the right
-        cam.elevation = -5.0
+        cam = side_camera(lookat=(0.05, 0.0, 0.6), distance=2.3)
         col = {r: 0 for r in rows}
         for label, run in runs.items():
             m = run.model
@@ -128,9 +124,7 @@ def render_loads(runs: dict, path: Path, size=(300, 380)) -> str | None:
                         f"bending {math.degrees(trunk['bending']):+.0f}°, twist {math.degrees(trunk['rotation']):+.0f}°\n"
                         f"heel {heel:.0f} mm, COM {com:.1f} cm from heels",
                         fontsize=8)
-        fig.tight_layout()
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
+        save_figure(plt, fig, path)
     finally:
         renderer.close()
     return None

@@ -416,6 +416,19 @@ class ControlLoop:
         read_ms: list[float] = []
         cols = {"state_ids": None, "idx": None}
 
+        def timed_read(read):
+            """The bus's `read()` (a whole read or the collect of a requested one), timed into
+            `read_ms`; None, with the fault recorded and the run ending, on a bus error."""
+            r0 = time.monotonic()
+            try:
+                state = read()
+            except BusError as e:
+                self._stop_reason = "fault"
+                self._fault(e.kind, e.message, e.actuator_id)
+                return None
+            read_ms.append((time.monotonic() - r0) * 1e3)
+            return state
+
         def finish(ctx, state) -> None:
             """The tick `ctx` with its measured `state`: tracking error, recording, view."""
             t_tick, mode, targets, desired, command, cmd_act, tracking = ctx
@@ -467,13 +480,8 @@ class ControlLoop:
                 break  # torque goes off in run()'s finally
             if pending is not None:  # the previous tick's state read (overlap_read)
                 ctx, pending = pending, None
-                try:
-                    r0 = time.monotonic()
-                    state = self.bus.collect_state()
-                    read_ms.append((time.monotonic() - r0) * 1e3)
-                except BusError as e:
-                    self._stop_reason = "fault"
-                    self._fault(e.kind, e.message, e.actuator_id)
+                state = timed_read(self.bus.collect_state)
+                if state is None:
                     break
                 finish(ctx, state)
             # ------------------------------------------------ input + IK
@@ -528,15 +536,14 @@ class ControlLoop:
                 if overlap:
                     self.bus.request_state()  # collected at the start of the next tick
                     pending = ctx
-                else:
-                    r0 = time.monotonic()
-                    state = self.bus.read_state()
-                    read_ms.append((time.monotonic() - r0) * 1e3)
             except BusError as e:
                 self._stop_reason = "fault"
                 self._fault(e.kind, e.message, e.actuator_id)
                 break
             if not overlap:
+                state = timed_read(self.bus.read_state)
+                if state is None:
+                    break
                 finish(ctx, state)
             if starting and not self.safety.starting:
                 starting = False

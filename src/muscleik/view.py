@@ -55,15 +55,24 @@ def agg_pyplot():
     return plt
 
 
-def _camera():
+def side_camera(lookat=(0.0, 0.0, 0.55), distance: float = 2.4):
+    """The side view of the posture pictures: looking along +y at the body's left side, forward
+    to the right, slightly from above."""
     import mujoco
 
     cam = mujoco.MjvCamera()
-    cam.lookat[:] = [0.0, 0.0, 0.55]
-    cam.distance = 2.4
-    cam.azimuth = 90.0  # looking along +y: the body's left side, forward to the right
+    cam.lookat[:] = lookat
+    cam.distance = distance
+    cam.azimuth = 90.0
     cam.elevation = -5.0
     return cam
+
+
+def save_figure(plt, fig, path) -> None:
+    """Lay out, write (100 dpi) and close a posture picture."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def render_strip(model, postures: Sequence[np.ndarray], labels: Sequence[str], path: Path | str,
@@ -79,7 +88,7 @@ def render_strip(model, postures: Sequence[np.ndarray], labels: Sequence[str], p
     plt = agg_pyplot()
     try:
         d = mujoco.MjData(model.m)
-        cam = _camera()
+        cam = side_camera()
         fig, ax = plt.subplots(1, len(postures), figsize=(3.2 * len(postures), 3.9), squeeze=False)
         for k, (q, label) in enumerate(zip(postures, labels)):
             d.qpos[:] = model.full_qpos(np.asarray(q, float))
@@ -88,9 +97,7 @@ def render_strip(model, postures: Sequence[np.ndarray], labels: Sequence[str], p
             ax[0, k].imshow(renderer.render())
             ax[0, k].set_title(label, fontsize=9)
             ax[0, k].axis("off")
-        fig.tight_layout()
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
+        save_figure(plt, fig, path)
     finally:
         renderer.close()
     return None
@@ -170,7 +177,7 @@ class OperatorView:
                 pelvis0 = np.array(ik0 if ik0 is not None else st.body_pos.get("pelvis", np.zeros(3)), float)
             with self.viewer.lock():
                 if self.frames < VIEW_HZ:  # the viewer sets its own camera while loading
-                    cam = _camera()
+                    cam = side_camera()
                     self.viewer.cam.lookat[:] = cam.lookat
                     self.viewer.cam.distance, self.viewer.cam.azimuth = cam.distance, cam.azimuth
                     self.viewer.cam.elevation = cam.elevation
