@@ -173,9 +173,9 @@ def test_two_processes_give_the_one_process_result(both, parallel, model):
 
 
 def test_a_seam_that_disagrees_falls_back_to_one_process(both, model, excerpt, monkeypatch):
-    import muscleik.retarget.core as core
+    import muscleik.retarget.drive as drive
 
-    monkeypatch.setattr(core, "SEAM_TOL_RAD", -1.0)  # every seam "disagrees"
+    monkeypatch.setattr(drive, "SEAM_TOL_RAD", -1.0)  # every seam "disagrees"
     r = retarget(excerpt, model, RetargetOptions(criterion="muscle", grf=str(WALK_GRF), plot=False, video=False,
                                                  processes=2))
     assert all(seam["fell_back"] for seam in r.seams.values())
