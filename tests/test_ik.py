@@ -495,3 +495,42 @@ def test_a_loaded_heel_that_crept_up_is_brought_back_into_the_contact_band(model
                             st=SimpleNamespace(contact_pos=cp, J_contact=ctx.st.J_contact))
     hi = LoadedHeelsStay(heels).rows(moved).hi
     assert hi[0] == pytest.approx(1e-7 - 0.4e-3, abs=1e-12)
+
+
+def test_stack_scales_and_orders_rows_as_written_out_row_by_row():
+    # Oracle: every row written out one at a time (row i of a set times its scale, the sets
+    # sorted by level, stable within a level), the simple bounds intersected first.
+    rng = np.random.default_rng(7)
+    n = 4
+    scalar_scale = Rows(Level.FORCES, "scalar", rng.normal(size=(2, n)), -rng.random(2), np.full(2, np.inf), "N", scale=0.25)
+    vector_scale = Rows(Level.FORCES, "vector", rng.normal(size=(3, n)), np.full(3, -np.inf), rng.random(3), "N",
+                        scale=1.0 / np.array([2.0, 4.0, 8.0]))
+    sets = [Rows(Level.PELVIS, "pelvis", rng.normal(size=(2, n)), np.ones(2), np.ones(2), "m"),
+            Rows(Level.HARD, "box", np.eye(n), -np.ones(n), np.ones(n), "rad", simple=True),
+            vector_scale,
+            Rows.empty(Level.BALANCE, "empty", n, "m"),
+            Rows(Level.HARD, "tighter box", np.eye(n), -0.5 * np.ones(n), 2 * np.ones(n), "rad", simple=True),
+            Rows(Level.FEET, "feet", rng.normal(size=(1, n)), np.zeros(1), np.zeros(1), "m"),
+            scalar_scale]
+    qp = stack(np.eye(n), np.zeros(n), sets)
+    general = [r for r in sets if not r.simple and len(r)]
+    order = sorted(range(len(general)), key=lambda i: (general[i].level, i))
+    A, bl, bu, ends = [], [-0.5] * n, [1.0] * n, []
+    for i in order:
+        r = general[i]
+        s = np.broadcast_to(np.asarray(r.scale, float), (len(r),))
+        for j in range(len(r)):
+            A.append(r.G[j] * s[j])
+            bl.append(r.lo[j] * s[j])
+            bu.append(r.hi[j] * s[j])
+        if i == order[-1] or general[order[order.index(i) + 1]].level != r.level:
+            ends.append(len(bl))
+    np.testing.assert_array_equal(qp.A, np.array(A))
+    np.testing.assert_array_equal(qp.bl, np.array(bl))
+    np.testing.assert_array_equal(qp.bu, np.array(bu))
+    assert qp.levels == (Level.HARD, Level.FEET, Level.FORCES, Level.PELVIS)
+    np.testing.assert_array_equal(qp.break_points, [n] + ends)  # the simple bounds: a level of their own
+    assert [r.name for r in qp.rows] == ["feet", "vector", "scalar", "pelvis"]
+    with pytest.raises(ValueError, match="simple bounds"):
+        stack(np.eye(n), np.zeros(n), sets + [Rows(Level.FEET, "late box", np.eye(n), -np.ones(n), np.ones(n), "rad",
+                                                   simple=True)])

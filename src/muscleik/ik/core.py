@@ -115,6 +115,11 @@ class IK:
         self._floor_all = Floor()
         self._heel_points = heels
         self._heel_kind = heel_points(model)
+        # The limits of a step hold no state (they read everything from the step's context):
+        # made once, `limits` picks those the options ask for.
+        self._support = SupportPolygon(self._heel_kind)
+        self._force_limits = {"heels": LoadedHeelsStay(self._heel_kind), "capacity": MuscleCapacity(),
+                              "pushes": GroundPushes(self._heel_kind), "passive": PassiveFloor()}
         self.solver = LexicographicSolver()
         self.reset()
 
@@ -173,13 +178,14 @@ class IK:
         cfg = self.config
         out = list(self._limits)
         if cfg.balance == "static":
-            out.append(SupportPolygon(self._heel_kind))
+            out.append(self._support)
         if cfg.criterion == "muscle" and statics_feasible:
+            lim = self._force_limits
             if cfg.contact_complementarity:
-                out.append(LoadedHeelsStay(self._heel_kind))
-            out += [MuscleCapacity(), GroundPushes(self._heel_kind)]
+                out.append(lim["heels"])
+            out += [lim["capacity"], lim["pushes"]]
             if cfg.lower_rows == "hard":
-                out.append(PassiveFloor())
+                out.append(lim["passive"])
         return out
 
     def statics_options(self, goal: Goal) -> dict:

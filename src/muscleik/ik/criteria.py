@@ -30,6 +30,13 @@ from muscleik.ik.configuration import StepContext
 CURVATURE_FLOOR = 1e-12  # a criterion with less mean curvature than this is treated as flat
 
 
+def _add_to_diagonal(H: np.ndarray, value: float, start: int = 0) -> None:
+    """H[i, i] += value for i ≥ start, in place (without building an identity)."""
+    n = H.shape[0]
+    flat = H.reshape(-1) if H.flags.c_contiguous else H.flat  # a view either way
+    flat[start * (n + 1):: n + 1] += value
+
+
 def criterion_hessian(ctx: StepContext, criterion: str | None = None) -> np.ndarray:
     """Hessian of the criterion (n × n), scaled to trace/n = 1."""
     cfg, n = ctx.config, ctx.model.n
@@ -51,8 +58,9 @@ def criterion_hessian(ctx: StepContext, criterion: str | None = None) -> np.ndar
         if cfg.weight == "normalised":
             df = df / ctx.model.muscle.f0[:, None]
         H = df.T @ df
-        H.flat[:: n + 1] += cfg.damping * max(CURVATURE_FLOOR, np.trace(H) / n)  # + damping·I
-    return H / max(CURVATURE_FLOOR, np.trace(H) / n)
+        _add_to_diagonal(H, cfg.damping * max(CURVATURE_FLOOR, np.trace(H) / n))  # + damping·I
+    H /= max(CURVATURE_FLOOR, np.trace(H) / n)
+    return H
 
 
 @dataclass(frozen=True)
@@ -71,7 +79,7 @@ class Criterion:
         if self.posture_weight > 0 and self.posture_ref is not None:
             j = slice(model.n_root, None)
             w = self.posture_weight
-            H[j, j] += w * np.eye(model.n - model.n_root)
+            _add_to_diagonal(H, w, model.n_root)  # + w·I on the joints
             f[j] += w * (ctx.q[model.nq_root:] - self.posture_ref[model.nq_root:])
         if self.effort_weight > 0 and ctx.effort_gradient is not None and ctx.statics is not None and ctx.statics.cost > 0:
             f += self.effort_weight * ctx.effort_gradient / ctx.statics.cost

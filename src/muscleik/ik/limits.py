@@ -6,6 +6,7 @@ Each limit carries its level and says its rows; `residual_at(conf)` is how far t
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -30,6 +31,14 @@ def joint_range(model: Model, on: bool) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+@functools.lru_cache(maxsize=None)
+def _identity(n: int) -> np.ndarray:
+    """The n × n identity, read-only (the G of simple bounds, the same at every step)."""
+    eye = np.eye(n)
+    eye.setflags(write=False)
+    return eye
+
+
 @dataclass(frozen=True)
 class JointLimitsAndTrustRegion:
     """θ_min ≤ θ + Δθ ≤ θ_max and |Δθ| ≤ `max_joint_step` (a posture already past a limit may
@@ -43,13 +52,15 @@ class JointLimitsAndTrustRegion:
 
     def rows(self, ctx: StepContext) -> Rows:
         model, step = ctx.model, ctx.config.max_joint_step
-        lo = np.full(model.n, -step)
-        hi = np.full(model.n, step)
+        nr = model.n_root
+        lo, hi = np.empty(model.n), np.empty(model.n)
+        lo[:nr], hi[:nr] = -step, step
         qj = ctx.q[model.nq_root:]
-        j = slice(model.n_root, None)
-        lo[j] = np.minimum(np.maximum(self.lower[j] - qj, -step), 0.0)
-        hi[j] = np.maximum(np.minimum(self.upper[j] - qj, step), 0.0)
-        return Rows(self.level, self.name, np.eye(model.n), lo, hi, "rad", simple=True)
+        np.subtract(self.lower[nr:], qj, out=lo[nr:])
+        np.subtract(self.upper[nr:], qj, out=hi[nr:])
+        np.minimum(np.maximum(lo[nr:], -step, out=lo[nr:]), 0.0, out=lo[nr:])
+        np.maximum(np.minimum(hi[nr:], step, out=hi[nr:]), 0.0, out=hi[nr:])
+        return Rows(self.level, self.name, _identity(model.n), lo, hi, "rad", simple=True)
 
     def residual_at(self, conf: Configuration) -> float:
         m = conf.model
@@ -193,16 +204,24 @@ class SupportPolygon:
             return Rows.empty(self.level, self.name, ctx.model.n, "m")
         nrm, off = eq[:, :2], eq[:, 2]  # n·p + off ≤ 0 inside
         hi = -off - nrm @ st.com[:2] - ctx.config.polygon_margin
-        G = [nrm @ st.J_com[:2]]
+        G = nrm @ st.J_com[:2]
         # The polygon is that of the contacts at the start of the step: a heel that leaves the
         # floor in the step shrinks it, and the next steps bring the COM over the rest (this
         # level has priority over the pelvis). Forbidding the heel to leave until the COM is over
         # the other contacts was tried: in the squat the pelvis target then pins the COM behind
         # the toes, one heel stays down at its ankle limit and the squat stalls.
-        return Rows(self.level, self.name, np.vstack(G), np.full(len(hi), -np.inf), hi, "m")
+        return Rows(self.level, self.name, G, np.full(len(hi), -np.inf), hi, "m")
 
     def residual_at(self, conf: Configuration) -> float:
         return com_outside(conf.state, conf.contact_mask)
+
+
+def _force_rows(dfdq: np.ndarray, dbound_dL: np.ndarray, B: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """∂(f − f_bound)/∂θ of the muscles `rows` (indices): the bound moves with the muscle's
+    length, ∂f_bound/∂θ = (∂f_bound/∂L)(∂L/∂θ) = −(∂f_bound/∂L) Bᵀ."""
+    G = np.multiply(dbound_dL[:, None], B.T)
+    G += dfdq
+    return G.take(rows, axis=0)
 
 
 @dataclass(frozen=True)
@@ -219,14 +238,14 @@ class MuscleCapacity:
         if ctx.dfdq is None or ctx.statics is None:
             return Rows.empty(self.level, self.name, ctx.model.n, "N")
         st, f, res = ctx.st, ctx.statics.forces, ctx.statics
-        dmax = st.df_max_dL[:, None] * (-st.B.T)
         # A muscle held at its bound moves with that bound (its ∂f/∂θ is the bound's, by the
         # active-set sensitivity): its row would be 0·Δθ ≤ 0 up to rounding, so it is left out.
-        up = ~res.active_upper
-        G = (ctx.dfdq - dmax)[up]
-        hi = np.maximum(st.f_max - f, 0.0)[up]
-        return Rows(self.level, self.name, G, np.full(len(hi), -np.inf), hi, "N",
-                    scale=1.0 / ctx.model.muscle.f0[up])
+        up = np.flatnonzero(~res.active_upper)
+        G = _force_rows(ctx.dfdq, st.df_max_dL, st.B, up)
+        hi = st.f_max - f
+        np.maximum(hi, 0.0, out=hi)
+        return Rows(self.level, self.name, G, np.full(len(up), -np.inf), hi.take(up), "N",
+                    scale=1.0 / ctx.model.muscle.f0.take(up))
 
     def residual_at(self, conf: Configuration) -> float:
         res = conf.statics_result()
@@ -247,12 +266,12 @@ class PassiveFloor:
         if ctx.dfdq is None or ctx.statics is None:
             return Rows.empty(self.level, self.name, ctx.model.n, "N")
         st, f, res = ctx.st, ctx.statics.forces, ctx.statics
-        dmin = st.df_min_dL[:, None] * (-st.B.T)
-        lo_ = ~res.active_lower
-        G = (ctx.dfdq - dmin)[lo_]
-        lo = -np.maximum(f - st.f_min, 0.0)[lo_]
-        return Rows(self.level, self.name, G, lo, np.full(len(lo), np.inf), "N",
-                    scale=1.0 / ctx.model.muscle.f0[lo_])
+        free = np.flatnonzero(~res.active_lower)
+        G = _force_rows(ctx.dfdq, st.df_min_dL, st.B, free)
+        lo = f - st.f_min
+        np.negative(np.maximum(lo, 0.0, out=lo), out=lo)
+        return Rows(self.level, self.name, G, lo.take(free), np.full(len(free), np.inf), "N",
+                    scale=1.0 / ctx.model.muscle.f0.take(free))
 
     def residual_at(self, conf: Configuration) -> float:
         return 0.0  # met by the statics at every posture where it has a solution

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,5 +47,5 @@ class Rows:
 
 def clip_norm(e: np.ndarray, limit: float) -> np.ndarray:
     """`e` shortened to norm `limit` (the trust region of a task's error)."""
-    nrm = float(np.linalg.norm(e))
+    nrm = math.sqrt(e @ e)  # np.linalg.norm's own formula for a vector, without its overhead
     return e * (limit / nrm) if nrm > limit else e

@@ -92,49 +92,51 @@ class StackedQP:
 
 def stack(H: np.ndarray, f: np.ndarray, rows: Sequence[Rows]) -> StackedQP:
     n = H.shape[0]
+    top = min((r.level for r in rows), default=Level.HARD)
     lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+    general = []  # (level, rows, row count) of the non-simple, non-empty row sets
     for r in rows:
         if r.simple:
-            if r.level != min(x.level for x in rows):
+            if r.level != top:
                 raise ValueError(f"{r.name}: simple bounds must sit in the highest level")
-            lo, hi = np.maximum(lo, r.lo), np.minimum(hi, r.hi)
-    general = sorted((r for r in rows if not r.simple and len(r)), key=lambda r: r.level)
-    A, bl, bu, ends, levels = [], [lo], [hi], [], []
-    count = n
-    top = min((r.level for r in rows), default=Level.HARD)
-    for r in general:
-        if levels and r.level != levels[-1]:
-            ends.append(count)
-        if not levels or r.level != levels[-1]:
-            levels.append(r.level)
-        s = r.scale
-        if isinstance(s, (int, float)):
-            # A scalar (most rows: 1.0, which needs no product at all) skips the broadcast.
-            if s == 1.0:
-                A.append(r.G)
-                bl.append(r.lo)
-                bu.append(r.hi)
-            else:
-                A.append(r.G * s)
-                bl.append(r.lo * s)
-                bu.append(r.hi * s)
+            np.maximum(lo, r.lo, out=lo)
+            np.minimum(hi, r.hi, out=hi)
         else:
-            s = np.broadcast_to(np.asarray(s, float), (len(r),))
-            A.append(r.G * s[:, None])
-            bl.append(r.lo * s)
-            bu.append(r.hi * s)
-        count += len(r)
+            k = len(r.lo)
+            if k:
+                general.append((r.level, r, k))
+    general.sort(key=lambda g: g[0])  # stable: the objects' order within a level
+    As, bls, bus = [], [lo], [hi]
+    ends, levels = [], []
+    count = n
+    for level, r, k in general:
+        if not levels or level != levels[-1]:
+            if levels:
+                ends.append(count)
+            levels.append(level)
+        s = r.scale
+        if isinstance(s, (int, float)) and s == 1.0:  # most rows: no product at all
+            As.append(r.G)
+            bls.append(r.lo)
+            bus.append(r.hi)
+        else:
+            s = np.asarray(s, float)
+            As.append(r.G * (s[:, None] if s.ndim else s))
+            bls.append(r.lo * s)
+            bus.append(r.hi * s)
+        count += k
     if levels and levels[0] != top:  # the simple bounds form a level of their own
         ends.insert(0, n)
         levels.insert(0, top)
     ends.append(count)
     if not levels:
         levels = [top]
-    A = np.vstack(A) if A else np.zeros((0, n))
-    bl, bu = np.concatenate(bl), np.concatenate(bu)
-    sense = np.zeros(len(bu), dtype=np.int32)
+    A = np.concatenate(As) if As else np.zeros((0, n))
+    bl, bu = np.concatenate(bls), np.concatenate(bus)
+    sense = np.zeros(count, dtype=np.int32)
     # Equalities stay plain two-sided rows (bl = bu): daqp's hierarchical mode softens only those.
-    return StackedQP(H, f, A, bu, bl, sense, np.array(ends, dtype=np.int32), tuple(levels), tuple(general))
+    return StackedQP(H, f, A, bu, bl, sense, np.array(ends, dtype=np.int32), tuple(levels),
+                     tuple(g[1] for g in general))
 
 
 def residuals(rows: Sequence[Rows], dtheta: np.ndarray) -> tuple[Residual, ...]:

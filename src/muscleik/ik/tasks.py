@@ -7,6 +7,7 @@ still to go on the nonlinear model, in the task's unit.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -20,14 +21,12 @@ from muscleik.model import State
 
 def rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
     """World-frame rotation vector ω (rad) with exp(ω) R = R_target."""
-    qt, qc = np.zeros(4), np.zeros(4)
-    mujoco.mju_mat2Quat(qt, np.ascontiguousarray(R_target).reshape(-1))
-    mujoco.mju_mat2Quat(qc, np.ascontiguousarray(R).reshape(-1))
-    conj = np.zeros(4)
-    mujoco.mju_negQuat(conj, qc)
-    qe = np.zeros(4)
-    mujoco.mju_mulQuat(qe, qt, conj)
-    w = np.zeros(3)
+    qt, qc, qe = np.empty(4), np.empty(4), np.empty(4)
+    mujoco.mju_mat2Quat(qt, np.asarray(R_target, float).ravel())
+    mujoco.mju_mat2Quat(qc, np.asarray(R, float).ravel())
+    mujoco.mju_negQuat(qc, qc)  # element-wise: in place is safe
+    mujoco.mju_mulQuat(qe, qt, qc)
+    w = np.empty(3)
     mujoco.mju_quat2Vel(w, qe, 1.0)
     return w
 
@@ -44,13 +43,18 @@ class BodyPosition:
     unit: str = "m"
 
     def _axes(self) -> list[int]:
-        return [a for a in self.axes if np.isfinite(self.target[a])]
+        return [a for a in self.axes if math.isfinite(self.target[a])]
 
     def rows(self, ctx: StepContext) -> Rows:
         axes = self._axes()
         st = ctx.st
-        e = clip_norm((self.target - st.body_pos[self.body])[axes], ctx.config.max_pelvis_step)
-        return Rows(self.level, self.name, st.J_body[self.body][:3][axes], e, e, "m")
+        d = self.target - st.body_pos[self.body]
+        J = st.J_body[self.body]
+        if axes == [0, 1, 2]:  # every axis (the common case): slices, no fancy indexing
+            e, G = clip_norm(d, ctx.config.max_pelvis_step), J[:3]
+        else:
+            e, G = clip_norm(d[axes], ctx.config.max_pelvis_step), J[axes]
+        return Rows(self.level, self.name, G, e, e, "m")
 
     def residual_at(self, conf) -> float:
         """Distance (m) still to go at a `Configuration`."""
@@ -58,7 +62,10 @@ class BodyPosition:
 
     def error(self, st: State) -> float:
         axes = self._axes()
-        return float(np.linalg.norm((self.target - st.body_pos[self.body])[axes])) if axes else 0.0
+        if not axes:
+            return 0.0
+        d = (self.target - st.body_pos[self.body])[axes]
+        return math.sqrt(d @ d)
 
 
 @dataclass(frozen=True)
@@ -81,7 +88,8 @@ class BodyOrientation:
         return self.error(conf.state)
 
     def error(self, st: State) -> float:
-        return float(np.linalg.norm(rotation_error(self.target, st.body_mat[self.body])))
+        w = rotation_error(self.target, st.body_mat[self.body])
+        return math.sqrt(w @ w)
 
 
 def pose_tasks(body: str, pos: np.ndarray, mat: np.ndarray | None, level: Level, label: str) -> list:
