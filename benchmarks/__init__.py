@@ -28,6 +28,8 @@ BENCHMARKS: dict[str, str] = {
     "dxl_ping_thread_ms": "muscleik.benchmarks.bench_dynamixel:dxl_ping_thread_ms",
     "path_fit_length_rms_mm": "muscleik.benchmarks.bench_core:path_fit_length_rms_mm",
     "path_fit_moment_arm_rms_mm": "muscleik.benchmarks.bench_core:path_fit_moment_arm_rms_mm",
+    "path_fit_abdomen_length_rms_mm": "muscleik.benchmarks.bench_abdomen:path_fit_abdomen_length_rms_mm",
+    "path_fit_abdomen_moment_arm_rms_mm": "muscleik.benchmarks.bench_abdomen:path_fit_abdomen_moment_arm_rms_mm",
 }
 
 

@@ -42,3 +42,50 @@ def ik_step_abdomen_ms() -> dict:
                      geometry={n: m.geometry for n, m in models.items()},
                      ratio_to_myolegs_same_geometry=abd / exact if models["myolegs_abdomen"].geometry == "exact"
                      else abd / base, myolegs_exact_median=exact)
+
+
+def _abdomen_path_errors(count: int = 300):
+    """Default (fitted) geometry of `myolegs_abdomen` against MuJoCo's exact paths at `count`
+    postures drawn uniformly within the joint ranges (independently of the fit's own samples):
+    length errors (mm) of every muscle, moment arm errors (mm) over the coordinates each crosses."""
+    from muscleik.model import Model
+
+    fitted, exact = Model("myolegs_abdomen"), Model("myolegs_abdomen", geometry="exact")
+    fit = fitted.path_fit
+    crossed = np.zeros((fitted.n, len(fitted.muscle_names)), bool)
+    for i in range(len(fitted.muscle_names)):
+        crossed[fit.coords_of(i), i] = True
+    rng = np.random.default_rng(54321)
+    lo, hi = exact.m.jnt_range[exact.joint_ids].T
+    q = exact.standing_posture()
+    eL, eB = [], []
+    for _ in range(count):
+        q2 = q.copy()
+        q2[exact.nq_root:] = rng.uniform(lo, hi)
+        a, b = fitted.evaluate(q2), exact.evaluate(q2)
+        eL.append(a.length - b.length)
+        eB.append((a.B - b.B)[crossed])
+    context = dict(geometry=fitted.geometry, geometry_reason=fitted.geometry_reason,
+                   exact_muscles=[fitted.muscle_names[i] for i in fit.exact_muscles],
+                   fit_seconds=float(fit.fit_seconds), fit_source=fitted.path_fit_source)
+    return np.concatenate(eL) * 1e3, np.concatenate(eB) * 1e3, context
+
+
+def _accuracy(err_mm: np.ndarray, **extra) -> dict:
+    a = np.abs(err_mm)
+    return {"median": float(np.sqrt(np.mean(a ** 2))), "p99": float(np.percentile(a, 99)), "n": int(a.size),
+            "rms": float(np.sqrt(np.mean(a ** 2))), "median_abs": float(np.median(a)), "max": float(a.max()), **extra}
+
+
+def path_fit_abdomen_length_rms_mm() -> dict:
+    """RMS (as `median`) of the abdomen model's default-geometry − exact muscle-tendon lengths (mm),
+    all 86 muscles (those on MuJoCo's path count with their zero error), held-out postures."""
+    eL, _, context = _abdomen_path_errors()
+    return _accuracy(eL, **context)
+
+
+def path_fit_abdomen_moment_arm_rms_mm() -> dict:
+    """RMS (as `median`) of the abdomen model's default-geometry − exact moment arms (mm), over
+    the coordinates each muscle crosses."""
+    _, eB, context = _abdomen_path_errors()
+    return _accuracy(eB, exact_muscles=context["exact_muscles"])

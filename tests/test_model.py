@@ -305,14 +305,18 @@ def test_strength_factor_scales_every_muscle_in_the_mujoco_model_too(stand):
         Model(strength=0.0)
 
 
-def test_abdomen_force_sensitivity_matches_central_differences(abdomen):
-    """∂f/∂θ through the same statics machinery, lumbar coordinates included."""
+@pytest.mark.parametrize("geometry", ["fitted", "exact"])
+def test_abdomen_force_sensitivity_matches_central_differences(geometry):
+    """∂f/∂θ through the same statics machinery, lumbar coordinates included: closed form on the
+    fitted geometry (erector spinae on MuJoCo's path), finite differences of the model on the exact."""
     from muscleik.statics import Statics
 
+    abdomen = Model("myolegs_abdomen", geometry=geometry)
     q = abdomen.squat_posture(0.15)
     # A forward lean, slightly bent and turned: off the symmetric posture, where the active set
-    # of the statics changes under any lateral bending.
-    for coord, v in (("flex_extension", -0.2), ("lat_bending", 0.05), ("axial_rotation", 0.05)):
+    # of the statics changes under any lateral bending (and off postures where a muscle sits
+    # within the differences' step of its bound in either geometry).
+    for coord, v in (("flex_extension", -0.2), ("lat_bending", 0.06), ("axial_rotation", 0.05)):
         q[abdomen.nq_root + abdomen.index[coord] - abdomen.n_root] = v
     s = Statics(abdomen)
     st = abdomen.evaluate(q)

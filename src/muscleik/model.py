@@ -232,20 +232,32 @@ class Model:
         if value not in GEOMETRIES:
             raise ModelError(f"geometry {value!r}: choose one of {', '.join(GEOMETRIES)}")
         if value in ("fitted", "auto") and self.path_fit is None:
-            from muscleik.paths import load_or_fit
+            from muscleik.paths import PathFitError, load_or_fit
 
             if self._digest is None:
                 self._digest = self._geometry_digest
-            self.path_fit, self.path_fit_source = load_or_fit(self, self._digest)
+            try:
+                self.path_fit, self.path_fit_source = load_or_fit(self, self._digest)
+            except PathFitError as e:
+                if value == "fitted":
+                    raise ModelError(f"geometry 'fitted': {e}; use geometry 'exact' or 'auto'") from None
+                self._geometry = "exact"
+                self.geometry_reason = f"auto: no path fit ({e})"
+                return
+        f = self.path_fit
+        exact = ""
+        if f is not None and len(f.exact_muscles):
+            exact = "; on MuJoCo's path (not smooth enough to fit: held-out length RMS of their fit): " + ", ".join(
+                f"{self.muscle_names[i]} ({r * 1e3:.1f} mm)" for i, r in zip(f.exact_muscles, f.exact_length_rms))
         if value == "auto":
-            f = self.path_fit
             ok = f.length_rms <= AUTO_LENGTH_RMS and f.moment_arm_rms <= AUTO_MOMENT_ARM_RMS
             value = "fitted" if ok else "exact"
             self.geometry_reason = (f"auto: path fit {f.length_rms * 1e3:.2f} mm length / {f.moment_arm_rms * 1e3:.2f} mm "
-                                    f"moment arm RMS (held out) {'within' if ok else 'beyond'} "
-                                    f"{AUTO_LENGTH_RMS * 1e3:g} / {AUTO_MOMENT_ARM_RMS * 1e3:g} mm")
+                                    f"moment arm RMS (held out, {f.n_muscles - len(f.exact_muscles)} fitted muscles) "
+                                    f"{'within' if ok else 'beyond'} {AUTO_LENGTH_RMS * 1e3:g} / {AUTO_MOMENT_ARM_RMS * 1e3:g} mm"
+                                    + (exact if ok else ""))
         else:
-            self.geometry_reason = "requested"
+            self.geometry_reason = "requested" + (exact if value == "fitted" else "")
         self._geometry = value
 
     # ------------------------------------------------------------------ setup
@@ -551,18 +563,81 @@ class Model:
         """(m, n, n) ∂²L/∂θ² of every muscle-tendon length at q (fitted geometry; m per rad²).
 
         ∂B/∂θ = −this (B[:, i] = −∂L_i/∂θ). The exact geometry has no closed form: use finite
-        differences of `evaluate` instead.
+        differences of `evaluate` instead. The muscles the fit leaves to MuJoCo's path
+        (`PathFit.exact_muscles`) get theirs as in `length_hessians`.
         """
-        if self.path_fit is None or self._geometry != "fitted":
-            raise ModelError("length_hessian needs geometry='fitted'")
-        return self.path_fit.lengths(self.theta(q), hessian=True)[2]
+        return self.length_hessians(q).dense()
 
     def length_hessians(self, q: np.ndarray) -> "MuscleHessians":
         """`length_hessian` kept per muscle over the coordinates it crosses, with the
-        contractions the statics needs (see `muscleik.paths.MuscleHessians`)."""
+        contractions the statics needs (see `muscleik.paths.MuscleHessians`).
+
+        Fitted muscles: the polynomials' second derivatives. Muscles on MuJoCo's path: forward
+        differences of MuJoCo's own moment arms (which are exact, analytic in the path) over the
+        coordinates they cross, one model pass per such coordinate, on a private MjData.
+        """
         if self.path_fit is None or self._geometry != "fitted":
             raise ModelError("length_hessian needs geometry='fitted'")
-        return self.path_fit.hessians(self.theta(q))
+        H = self.path_fit.hessians(self.theta(q))
+        if len(self.path_fit.exact_muscles):
+            self._exact_hessian_blocks(q, H.blocks)
+        return H
+
+    # ------------------------------------------------------------------ geometry
+    # Step of the forward differences of the exact muscles' moment arms (rad or m). MuJoCo's moment
+    # arms are analytic, so their rounding error over the step is ~1e-11 m/rad²; the truncation error
+    # is ~step·|∂³L/∂θ³| ≈ 1e-7 of the Hessian.
+    EXACT_HESSIAN_STEP = 1e-6
+
+    def _exact_paths(self, d: mujoco.MjData, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lengths (k,) and moment arms (n, k) of the fit's exact muscles from MuJoCo's tendon pass
+        on `d` (whose kinematics must be at the posture G was taken at)."""
+        m = self.m
+        mujoco.mj_tendon(m, d)
+        mujoco.mj_transmission(m, d)
+        a = self.muscle_ids[self.path_fit.exact_muscles]
+        mujoco.mju_sparse2dense(self._moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+        return d.actuator_length[a].copy(), -(self._moment[a] @ G).T
+
+    def _fitted_paths(self, q: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lengths (m,) and moment arms (n, m) of the fitted geometry at q, where `evaluate` has
+        just run the kinematics of self.d: the polynomials, and MuJoCo's path for the muscles the
+        fit leaves to it."""
+        length, dL = self.path_fit.lengths(self.theta(q))
+        B = -dL.T
+        ex = self.path_fit.exact_muscles
+        if len(ex):
+            length[ex], B[:, ex] = self._exact_paths(self.d, G)
+        return length, B
+
+    def _exact_hessian_blocks(self, q: np.ndarray, blocks: np.ndarray) -> None:
+        """Write the exact muscles' ∂²L/∂θ² blocks (over the coordinates each crosses, in the
+        fit's order) into `blocks` (m, D, D): forward differences of MuJoCo's moment arms."""
+        fit = self.path_fit
+        ex, ec = fit.exact_muscles, fit.exact_coords
+        d = getattr(self, "_fd_data", None)
+        if d is None:
+            d = self._fd_data = mujoco.MjData(self.m)
+        q = self.check_posture(q)
+
+        def moment_arms(qq):
+            d.qpos[:] = self.full_qpos(qq)
+            mujoco.mj_kinematics(self.m, d)
+            mujoco.mj_comPos(self.m, d)
+            return self._exact_paths(d, self.coupling(qq))[1]  # (n, k)
+
+        h = self.EXACT_HESSIAN_STEP
+        B0 = moment_arms(q)
+        cols = sorted({int(c) for c in ec.ravel() if c < self.n})
+        dB = {}
+        for c in cols:
+            e = np.zeros(self.n)
+            e[c] = h
+            dB[c] = (moment_arms(self.integrate(q, e)) - B0) / h  # (n, k): ∂B/∂θ_c
+        for k, i in enumerate(ex):
+            cs = [int(c) for c in ec[k] if c < self.n]
+            blk = np.array([[-dB[t][s, k] for t in cs] for s in cs])  # ∂²L_i/∂θ_s∂θ_t
+            blocks[i, : len(cs), : len(cs)] = 0.5 * (blk + blk.T)
 
     def _body_id(self, name: str) -> int:
         bid = self._body_ids.get(name)
@@ -671,8 +746,7 @@ class Model:
         mujoco.mj_comPos(m, d)
         G, curvature = self._coupling_terms(q)
         if self._geometry == "fitted":
-            length, dL = self.path_fit.lengths(self.theta(q))
-            B = -dL.T
+            length, B = self._fitted_paths(q, G)
         else:
             mujoco.mj_tendon(m, d)
             mujoco.mj_transmission(m, d)

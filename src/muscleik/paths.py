@@ -10,6 +10,13 @@ of OpenSim's PolynomialPathFitter — so that L, B and ∂B/∂θ of all muscles
 vectorised array operations. Coordinates are the model's independent ones: the knee's
 dependent translations and patella follow the knee angle inside MuJoCo's own path.
 
+A path that is not smooth cannot be held by a polynomial: a muscle wrapping a cylinder without a
+side site takes the shorter way round and flips sides where the two ways are equally long, so its
+length has a kink there and its moment arms jump (MyoLeg's lumbar erector spinae do this). Such a
+muscle, recognised by its own held-out error (`MUSCLE_LENGTH_RMS`, `MUSCLE_MOMENT_ARM_RMS`), is
+left out of the fit and listed in `PathFit.exact_muscles`: the fitted geometry takes its length
+and moment arms from MuJoCo's path (see `muscleik.model.Model`), the others from the polynomials.
+
 Muscles crossing the same coordinates share one monomial basis; every group's polynomial is
 evaluated at once (groups padded to the same number of coordinates and terms), so the cost does
 not grow with a Python loop over muscles. Accuracy is measured on postures not used in the fit
@@ -36,7 +43,7 @@ try:  # the compiled evaluation (a dependency); the numpy one below is its fallb
 except ImportError:  # pragma: no cover
     numba = None
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 CACHE_ENV = "MUSCLEIK_CACHE_DIR"  # overrides the user cache directory
 CROSS_TOL = 1e-5  # m: a moment arm above this at any sample means the muscle crosses the coordinate
 DEFAULT_SAMPLES = 1500  # fit postures (each gives a length and one moment arm per coordinate)
@@ -47,6 +54,13 @@ MAX_DEGREE = 6
 # on the calf muscles' passive forces, which follow the length error exponentially.
 LENGTH_TOL = 0.03e-3  # m
 MOMENT_ARM_TOL = 0.1e-3  # m
+# A muscle whose own held-out RMS errors at the group's degree exceed these is left to MuJoCo's
+# exact path (`PathFit.exact_muscles`). They sit between what smooth paths leave at degree 6
+# (MyoLeg's worst muscles: 0.3 mm length, 1.5 mm moment arm over the coordinates they cross) and
+# what a path with a kink leaves (the lumbar erector spinae: 4 mm and 8 mm), so a merely curved
+# path stays fitted and only a path a polynomial cannot follow goes to MuJoCo.
+MUSCLE_LENGTH_RMS = 1e-3  # m
+MUSCLE_MOMENT_ARM_RMS = 3e-3  # m, over the coordinates the muscle crosses
 UNLIMITED_RANGE = (-np.pi, np.pi)  # sampled range of a coordinate without joint limits
 
 
@@ -223,7 +237,10 @@ class MuscleHessians:
 @dataclass(frozen=True)
 class PathFit:
     """Fitted muscle-tendon lengths. g = muscle groups (same crossed coordinates), padded to D
-    coordinates and T terms; coordinates are columns of the model's independent θ."""
+    coordinates and T terms; coordinates are columns of the model's independent θ.
+
+    Muscles in `exact_muscles` are in no group (their rows of `lengths` are zero): their paths
+    could not be fitted and the model takes them from MuJoCo."""
 
     key: str
     n: int  # independent coordinates of the model
@@ -235,14 +252,23 @@ class PathFit:
     exponents: np.ndarray  # (g, T, D)
     coef: np.ndarray  # (g, Mg, T) (zero for padding)
     degree: np.ndarray  # (g,)
-    # Held-out accuracy (m): RMS over muscles and postures, and the worst single error.
+    # Held-out accuracy (m) of the fitted muscles: RMS over muscles and postures (moment arms over
+    # the coordinates each crosses), and the worst single error.
     length_rms: float
     length_max: float
     moment_arm_rms: float
     moment_arm_max: float
     fit_seconds: float
+    exact_muscles: np.ndarray  # (k,) muscles left to MuJoCo's path, ascending
+    exact_coords: np.ndarray  # (k, D) the coordinates each crosses, n for padding
+    exact_length_rms: np.ndarray  # (k,) held-out RMS errors their polynomial fit had (m)
+    exact_moment_arm_rms: np.ndarray  # (k,)
 
     def coords_of(self, muscle: int) -> list[int]:
+        """The coordinates muscle `muscle` crosses (fitted or exact)."""
+        hit = np.flatnonzero(self.exact_muscles == muscle)
+        if len(hit):
+            return [int(c) for c in self.exact_coords[hit[0]] if c < self.n]
         g, r = np.argwhere(self.group_muscles == muscle)[0]
         return [int(c) for c in self.group_coords[g] if c < self.n]
 
@@ -308,9 +334,12 @@ class PathFit:
         flat = [self.coef[g, : M[g], : T[g]].ravel() for g in range(len(T))]  # each group's (M, T), packed
         offsets = np.concatenate([[0], np.cumsum([len(c) for c in flat])])
         D = self.group_coords.shape[1]
+        if self.exact_coords.shape[1] > D:
+            raise PathFitError("exact muscles cross more coordinates than the padding holds")
         mc = np.full((m, D), n, np.int64)  # each muscle's coordinates, padded with n
         for g in range(len(T)):
             mc[self.group_muscles[g, : M[g]]] = self.group_coords[g]
+        mc[self.exact_muscles, : self.exact_coords.shape[1]] = self.exact_coords
         object.__setattr__(self, "_muscle_coords", mc)
         object.__setattr__(self, "_no_hessian", np.zeros((1, D, D)))
         object.__setattr__(self, "_kernel_args", (
@@ -323,7 +352,8 @@ class PathFit:
 
     def lengths(self, theta: np.ndarray, hessian: bool = False):
         """L (m,), ∂L/∂θ (m, n) and, with `hessian`, ∂²L/∂θ² (m, n, n) at θ (independent
-        coordinates, root entries ignored). Metres, per rad (or per m for slides)."""
+        coordinates, root entries ignored). Metres, per rad (or per m for slides). The rows of
+        `exact_muscles` are zero."""
         if numba is None:
             return self.lengths_numpy(theta, hessian)
         m, n = self.n_muscles, self.n
@@ -337,7 +367,8 @@ class PathFit:
         return L, dL, MuscleHessians(H, self._muscle_coords, n).dense()
 
     def hessians(self, theta: np.ndarray) -> "MuscleHessians":
-        """∂²L/∂θ² of every muscle at θ, each over the coordinates it crosses (see `MuscleHessians`)."""
+        """∂²L/∂θ² of every muscle at θ, each over the coordinates it crosses (see `MuscleHessians`;
+        the blocks of `exact_muscles` are zero)."""
         m, n = self.n_muscles, self.n
         H = np.zeros((m,) + self._no_hessian.shape[1:])
         if numba is None:
@@ -465,38 +496,27 @@ def fit_paths(model, *, samples: int = DEFAULT_SAMPLES, holdout: int = DEFAULT_H
         groups.setdefault(tuple(np.flatnonzero(crossed[:, i])), []).append(i)
     results = []
     err_L, err_B = [], []
+    exact: list[tuple[int, list[int], float, float]] = []  # (muscle, coords, length RMS, moment arm RMS)
     for coords, mus in groups.items():
         coords = list(coords)
-        dd = len(coords)
-        j = np.array(coords) - nr
-        centre = 0.5 * (lo[j] + hi[j]) if dd else np.zeros(0)
-        half = 0.5 * (hi[j] - lo[j]) if dd else np.ones(0)
-        x = (th[:, coords] - centre) / half
-        yL = L[:, mus]  # (N, Mg)
-        yB = -B[:, coords][:, :, mus] * half[None, :, None]  # ∂L/∂x̃ (N, d, Mg)
-        best = None
-        for deg in range(1, max_degree + 1) if dd else [0]:
-            E = _monomials(dd, deg)
-            phi, grad = _basis(x, E)
-            # Rows: lengths, then ∂L/∂x̃ for each coordinate (both in m).
-            Atr = np.concatenate([phi[tr], grad[tr].transpose(0, 2, 1).reshape(-1, len(E))])
-            ytr = np.concatenate([yL[tr], yB[tr].reshape(-1, len(mus))])
-            if Atr.shape[0] < 2 * len(E):
-                break  # too few samples for this many terms
-            coef = np.linalg.lstsq(Atr, ytr, rcond=None)[0]  # (T, Mg)
-            eL = phi[te] @ coef - yL[te]
-            eB = (np.einsum("ntd,tm->ndm", grad[te], coef) - yB[te]) / half[None, :, None]
-            best = (deg, E, coef, eL, eB)
-            if np.sqrt(np.mean(eL ** 2)) <= LENGTH_TOL and (not dd or np.sqrt(np.mean(eB ** 2)) <= MOMENT_ARM_TOL):
+        while mus:
+            deg, E, coef, eL, eB, centre, half = _fit_group(th, L, B, coords, mus, lo, hi, nr, tr, te, max_degree)
+            # A muscle the polynomial cannot follow (its own held-out error far beyond the fit's
+            # tolerance) goes to MuJoCo's path, and the group is refitted without it.
+            rL = np.sqrt(np.mean(eL ** 2, axis=0))  # (Mg,)
+            rB = np.sqrt(np.mean(eB ** 2, axis=(0, 1))) if len(coords) else np.zeros(len(mus))
+            bad = (rL > MUSCLE_LENGTH_RMS) | (rB > MUSCLE_MOMENT_ARM_RMS)
+            if not bad.any():
+                results.append((coords, mus, centre, half, E, coef, deg))
+                err_L.append(eL.ravel())
+                err_B.append(eB.ravel())
                 break
-        if best is None:
-            raise PathFitError(f"too few samples to fit muscles crossing {len(coords)} coordinates")
-        deg, E, coef, eL, eB = best
-        results.append((coords, mus, centre, half, E, coef, deg))
-        err_L.append(eL.ravel())
-        err_B.append(eB.ravel())
+            exact += [(mus[k], coords, float(rL[k]), float(rB[k])) for k in np.flatnonzero(bad)]
+            mus = [mu for mu, b in zip(mus, bad) if not b]
+    if not results:
+        raise PathFitError("no muscle path of this model could be fitted by polynomials")
     g = len(results)
-    D = max(len(r[0]) for r in results)
+    D = max(len(r[0]) for r in results + [(c,) for _, c, _, _ in exact])
     T = max(len(r[4]) for r in results)
     Mg = max(len(r[1]) for r in results)
     gm = np.full((g, Mg), nm, int)
@@ -514,17 +534,55 @@ def fit_paths(model, *, samples: int = DEFAULT_SAMPLES, holdout: int = DEFAULT_H
         E[k, : len(Ek), :dd] = Ek
         coef[k, : len(mus), : len(Ek)] = ck.T
         degree[k] = deg
+    exact.sort()
+    ex_coords = np.full((len(exact), D), n, int)
+    for k, (_, coords, _, _) in enumerate(exact):
+        ex_coords[k, : len(coords)] = coords
     eL = np.concatenate(err_L)
     eB = np.concatenate(err_B)
     return PathFit(key=key, n=n, n_muscles=nm, group_muscles=gm, group_coords=gc, centre=centre, half=half,
                    exponents=E, coef=coef, degree=degree,
                    length_rms=float(np.sqrt(np.mean(eL ** 2))), length_max=float(np.abs(eL).max()),
                    moment_arm_rms=float(np.sqrt(np.mean(eB ** 2))), moment_arm_max=float(np.abs(eB).max(initial=0.0)),
-                   fit_seconds=time.perf_counter() - t0)
+                   fit_seconds=time.perf_counter() - t0,
+                   exact_muscles=np.array([e[0] for e in exact], int), exact_coords=ex_coords,
+                   exact_length_rms=np.array([e[2] for e in exact]), exact_moment_arm_rms=np.array([e[3] for e in exact]))
+
+
+def _fit_group(th, L, B, coords, mus, lo, hi, nr, tr, te, max_degree):
+    """Least-squares polynomial of the muscles `mus` over `coords`, degree raised until the held-out
+    RMS errors are within LENGTH_TOL / MOMENT_ARM_TOL (or max_degree). Returns (degree, exponents,
+    coefficients (T, Mg), held-out length errors (N, Mg), moment arm errors (N, d, Mg), centre, half)."""
+    dd = len(coords)
+    j = np.array(coords, int) - nr
+    centre = 0.5 * (lo[j] + hi[j]) if dd else np.zeros(0)
+    half = 0.5 * (hi[j] - lo[j]) if dd else np.ones(0)
+    x = (th[:, coords] - centre) / half
+    yL = L[:, mus]  # (N, Mg)
+    yB = -B[:, coords][:, :, mus] * half[None, :, None]  # ∂L/∂x̃ (N, d, Mg)
+    best = None
+    for deg in range(1, max_degree + 1) if dd else [0]:
+        E = _monomials(dd, deg)
+        phi, grad = _basis(x, E)
+        # Rows: lengths, then ∂L/∂x̃ for each coordinate (both in m).
+        Atr = np.concatenate([phi[tr], grad[tr].transpose(0, 2, 1).reshape(-1, len(E))])
+        ytr = np.concatenate([yL[tr], yB[tr].reshape(-1, len(mus))])
+        if Atr.shape[0] < 2 * len(E):
+            break  # too few samples for this many terms
+        coef = np.linalg.lstsq(Atr, ytr, rcond=None)[0]  # (T, Mg)
+        eL = phi[te] @ coef - yL[te]
+        eB = (np.einsum("ntd,tm->ndm", grad[te], coef) - yB[te]) / half[None, :, None]
+        best = (deg, E, coef, eL, eB, centre, half)
+        if np.sqrt(np.mean(eL ** 2)) <= LENGTH_TOL and (not dd or np.sqrt(np.mean(eB ** 2)) <= MOMENT_ARM_TOL):
+            break
+    if best is None:
+        raise PathFitError(f"too few samples to fit muscles crossing {dd} coordinates")
+    return best
 
 
 def fit_key(model_digest: str, samples: int, holdout: int, max_degree: int, seed: int) -> str:
-    tol = f"{LENGTH_TOL * 1e6:.0f}um{MOMENT_ARM_TOL * 1e6:.0f}um"
+    tol = (f"{LENGTH_TOL * 1e6:.0f}um{MOMENT_ARM_TOL * 1e6:.0f}um"
+           f"x{MUSCLE_LENGTH_RMS * 1e6:.0f}um{MUSCLE_MOMENT_ARM_RMS * 1e6:.0f}um")
     return f"v{FORMAT_VERSION}-{model_digest[:32]}-{samples}-{holdout}-{max_degree}-{seed}-{tol}"
 
 
