@@ -183,3 +183,42 @@ def test_a_model_with_no_fittable_path_runs_the_exact_paths(tmp_path, cache):
     assert auto.geometry == "exact" and "no path fit" in auto.geometry_reason
     with pytest.raises(ModelError, match="geometry 'fitted'.*exact"):
         Model(f, geometry="fitted")
+
+
+# ---------------------------------------------------------------------- the chain model
+def test_the_chain_model_gives_the_full_models_paths(abdomen):
+    """The exact muscles run on a MuJoCo model of only the bodies their paths span; the same
+    muscles through the full model's tendon pass must give the same lengths, moment arms and
+    Hessians."""
+    assert abdomen.exact_path_route == "chain"
+    full = Model("myolegs_abdomen")
+    full._chain = False  # the full model's tendon pass
+    assert full.exact_path_route == "model"
+    ex = abdomen.path_fit.exact_muscles
+    for q in _random_postures(abdomen, 20, seed=7):
+        a, b = abdomen.evaluate(q), full.evaluate(q)
+        assert np.abs(a.length - b.length).max() <= 1e-12 and np.abs(a.B - b.B).max() <= 1e-12
+    Ha, Hb = abdomen.length_hessians(q).blocks[ex], full.length_hessians(q).blocks[ex]
+    assert np.abs(Ha - Hb).max() <= 1e-6 * np.abs(Hb).max()
+    chain = abdomen._chain
+    assert chain.model.nbody < abdomen.m.nbody / 5 and chain.model.ntendon == len(ex)
+
+
+def test_a_chain_model_that_differs_from_the_full_model_is_refused(abdomen):
+    chain = paths.ChainPaths(abdomen.m, abdomen.muscle_ids[abdomen.path_fit.exact_muscles])
+    chain.model.site_pos[0] += 0.002  # an attachment 2 mm off
+    with pytest.raises(paths.PathFitError, match="does not reproduce"):
+        chain._check(abdomen.m, abdomen.muscle_ids[abdomen.path_fit.exact_muscles], 2, 0)
+
+
+def test_a_muscle_on_a_fixed_tendon_gets_no_chain_model():
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_string("""
+<mujoco>
+  <worldbody><body><joint name="j" type="hinge" axis="0 1 0" range="-1 1"/><geom size="0.1" mass="1"/></body></worldbody>
+  <tendon><fixed name="t"><joint joint="j" coef="0.05"/></fixed></tendon>
+  <actuator><muscle name="m" tendon="t" lengthrange="0.1 0.3"/></actuator>
+</mujoco>""")
+    with pytest.raises(paths.PathFitError, match="spatial"):
+        paths.ChainPaths(m, [0])

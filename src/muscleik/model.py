@@ -216,6 +216,8 @@ class Model:
         self._nan_muscles = np.full(len(self.muscle_ids), np.nan)
         self._body_ids: dict[str, int] = {}
         self._geometry = "exact"
+        self._chain = None  # see exact_path_route
+        self.exact_path_note = ""
         self.geometry = geometry
 
     @property
@@ -589,9 +591,30 @@ class Model:
     # is ~step·|∂³L/∂θ³| ≈ 1e-7 of the Hessian.
     EXACT_HESSIAN_STEP = 1e-6
 
+    @property
+    def exact_path_route(self) -> str:
+        """How the fitted geometry computes the muscles it leaves to MuJoCo (`PathFit.exact_muscles`):
+        "chain" (a MuJoCo model of only the bodies their paths span, `muscleik.paths.ChainPaths`,
+        checked against the full model when built), "model" (the full model's tendon pass, where
+        the chain cannot be built) or "" (no such muscles)."""
+        if self.path_fit is None or not len(self.path_fit.exact_muscles):
+            return ""
+        if self._chain is None:
+            from muscleik.paths import ChainPaths, PathFitError
+
+            try:
+                self._chain = ChainPaths(self.m, self.muscle_ids[self.path_fit.exact_muscles])
+            except PathFitError as e:
+                self._chain = False
+                self.exact_path_note = str(e)
+        return "chain" if self._chain else "model"
+
     def _exact_paths(self, d: mujoco.MjData, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Lengths (k,) and moment arms (n, k) of the fit's exact muscles from MuJoCo's tendon pass
-        on `d` (whose kinematics must be at the posture G was taken at)."""
+        """Lengths (k,) and moment arms (n, k) of the fit's exact muscles at the posture of `d`
+        (whose qpos is set and, for the "model" route, its kinematics run; G taken there)."""
+        if self.exact_path_route == "chain":
+            L, J = self._chain(d.qpos)
+            return L, -(J @ G).T
         m = self.m
         mujoco.mj_tendon(m, d)
         mujoco.mj_transmission(m, d)
@@ -620,10 +643,13 @@ class Model:
             d = self._fd_data = mujoco.MjData(self.m)
         q = self.check_posture(q)
 
+        chain = self.exact_path_route == "chain"
+
         def moment_arms(qq):
             d.qpos[:] = self.full_qpos(qq)
-            mujoco.mj_kinematics(self.m, d)
-            mujoco.mj_comPos(self.m, d)
+            if not chain:
+                mujoco.mj_kinematics(self.m, d)
+                mujoco.mj_comPos(self.m, d)
             return self._exact_paths(d, self.coupling(qq))[1]  # (n, k)
 
         h = self.EXACT_HESSIAN_STEP
