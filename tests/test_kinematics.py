@@ -69,3 +69,29 @@ def test_a_wrong_ancestry_is_detected():
     dJ = _central(model, q, lambda s: s.J_contact)
     bad = kinematics.KinematicDerivatives.from_terms(wrong).dJ_contact
     assert np.abs(bad - dJ).max() > 100 * REL_TOL * np.abs(dJ).max()
+    # The compiled contractions read the same ancestry: they go wrong with it.
+    assert wrong.compiled
+    rng = np.random.default_rng(5)
+    F, pts = rng.normal(0, 100, (4, 3)), np.array([0, 3, 4, 9])
+    assert np.abs(wrong.force_stiffness(F, pts) - t.force_stiffness(F, pts)).max() > 1e-3 * np.abs(t.force_stiffness(F, pts)).max()
+
+
+@pytest.mark.parametrize("loads", [(), (Load("chest", 25.0), Load("pelvis", 0.0, (15.0, -5.0, -120.0)))],
+                         ids=["bare", "loads"])
+def test_compiled_contractions_match_the_array_versions(loads):
+    """The numba loops (the step's path) against the numpy formulas (the FD-checked reference)."""
+    model = Model(loads=loads)
+    rng = np.random.default_rng(11)
+    for q in _postures(model, 3, seed=4):
+        t = model.evaluate(q).kinematic_terms
+        assert t.compiled
+        pts = rng.choice(len(model.contacts), 5, replace=False)
+        F, nu = rng.normal(0, 100, (len(pts), 3)), rng.normal(0, 1, model.n)
+        pairs = [(t.gravity_stiffness(), t.gravity_stiffness_numpy()),
+                 (t.force_stiffness(F, pts), t.force_stiffness_numpy(F, pts)),
+                 (t.contracted_point_derivatives(nu, pts), t.contracted_point_derivatives_numpy(nu, pts)),
+                 (t.contracted_point_derivatives(nu), t.contracted_point_derivatives_numpy(nu))]
+        for fast, ref in pairs:
+            assert np.abs(fast - ref).max() <= 1e-12 * np.abs(ref).max()
+        # the knee coupling (G and its curvature) enters both
+        assert np.abs(t.curvature).max() > 0

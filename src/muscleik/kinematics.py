@@ -26,6 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+try:  # the compiled contractions (a dependency); the array versions below are their fallback and reference
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
+
 
 def dof_ancestry(parent: np.ndarray, local_rotations: tuple[int, ...] = ()) -> np.ndarray:
     """(nv, nv) bool: anc[i, j] = dof i is dof j or one of its ancestors in the dof tree.
@@ -107,6 +112,14 @@ class KinematicTerms:
     gravity: np.ndarray  # (3,)
     point_dofs: np.ndarray  # (P, nd) from `point_dofs` (padded with nv)
     point_anc: np.ndarray  # (P, nd, nd) ancestry among each point's dofs
+    # (nv,) the one coordinate each dof follows (G[j, dof_coord[j]] is row j's only entry, and
+    # curvature's too), or None when G is not of that form: the compiled contractions need it.
+    dof_coord: np.ndarray | None = None
+
+    @property
+    def compiled(self) -> bool:
+        """The contractions run as the compiled loops (numba installed, G one entry per row)."""
+        return numba is not None and self.dof_coord is not None
 
     @property
     def axes(self) -> np.ndarray:
@@ -157,6 +170,16 @@ class KinematicTerms:
 
     def gravity_stiffness(self) -> np.ndarray:
         """(n, n): S[a, c] = ∂τ_g[a]/∂θ_c, gravity on the model's bodies plus the loads."""
+        if self.compiled:
+            pairs, mutual = _ancestor_pairs(self.anc)
+            S = np.zeros((self.G.shape[1],) * 2)
+            _gravity_kernel(self.cdof, self.com_offset, self.dof_mass, self.gravity, self.J_points, self.n_contacts,
+                            self.load_wrench, pairs, mutual, self.dof_coord, self.G, self.curvature, S)
+            return S
+        return self.gravity_stiffness_numpy()
+
+    def gravity_stiffness_numpy(self) -> np.ndarray:
+        """`gravity_stiffness` as array operations (the fallback, and the tests' second implementation)."""
         g = self.gravity
         V = self.V
         Y = np.stack([V[1] * g[2] - V[2] * g[1], V[2] * g[0] - V[0] * g[2], V[0] * g[1] - V[1] * g[0]])  # V_j × g
@@ -170,6 +193,17 @@ class KinematicTerms:
         """(n, n): K[a, c] = Σ_p F_p·∂J_θ[p, :, a]/∂θ_c, for world-fixed forces F (P', 3) on the
         points `points` (indices; default all): the contraction of `point_jacobian_derivatives`
         with forces, without building it."""
+        if self.compiled:
+            idx = np.arange(len(self.J_points)) if points is None else np.asarray(points, np.int64)
+            pairs, mutual = _ancestor_pairs(self.anc)
+            S = np.zeros((self.G.shape[1],) * 2)
+            _force_kernel(self.cdof, self.J_points, idx, np.asarray(F, float), pairs, mutual, self.dof_coord, self.G,
+                          self.curvature, S)
+            return S
+        return self.force_stiffness_numpy(F, points)
+
+    def force_stiffness_numpy(self, F: np.ndarray, points: np.ndarray | None = None) -> np.ndarray:
+        """`force_stiffness` as array operations."""
         J = self.J_points if points is None else self.J_points[points]
         return self._stiffness(*_moments(J, F))
 
@@ -178,6 +212,17 @@ class KinematicTerms:
         coordinates: the contraction of `point_jacobian_derivatives` with ν over its column
         index, without building it. With u = G ν, Σ_j u_j ∂J_j/∂q_i = ω_i × Σ_{j: i anc j} u_j J_j
         + (Σ_{j strict anc i} u_j ω_j) × J_i."""
+        if self.compiled:
+            idx = np.arange(len(self.J_points)) if points is None else np.asarray(points, np.int64)
+            pairs, mutual = _ancestor_pairs(self.anc)
+            out = np.zeros((len(idx), 3, self.G.shape[1]))
+            _contracted_kernel(self.cdof, self.J_points, idx, np.asarray(nu, float), pairs, mutual, self.dof_coord,
+                               self.G, self.curvature, out)
+            return out
+        return self.contracted_point_derivatives_numpy(nu, points)
+
+    def contracted_point_derivatives_numpy(self, nu: np.ndarray, points: np.ndarray | None = None) -> np.ndarray:
+        """`contracted_point_derivatives` as array operations."""
         J = self.J_points if points is None else self.J_points[points]
         P, _, nv = J.shape
         u = self.G @ nu
@@ -206,6 +251,129 @@ def _ancestry_weights(anc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         hit = (anc, np.ascontiguousarray(anc.T, dtype=float), (anc & ~anc.T).astype(float))
         _ANCESTRY_WEIGHTS[id(anc)] = hit
     return hit[1], hit[2]
+
+
+_ANCESTOR_PAIRS: dict[int, tuple] = {}
+
+
+def _ancestor_pairs(anc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (i, j) with anc[i, j] as a (K, 2) array, and whether anc[j, i] holds too (a dof with
+    itself, the free joint's rotations among themselves), made once per ancestry array."""
+    hit = _ANCESTOR_PAIRS.get(id(anc))
+    if hit is None or hit[0] is not anc:
+        pairs = np.argwhere(anc).astype(np.int64)
+        hit = (anc, pairs, anc[pairs[:, 1], pairs[:, 0]].copy())
+        _ANCESTOR_PAIRS[id(anc)] = hit
+    return hit[1], hit[2]
+
+
+# ---------------------------------------------------------------------- compiled contractions
+# The contractions as loops over the ancestor pairs of the dof tree (a few hundred), with G read
+# through each dof's one coordinate. As array operations each is some fifteen small numpy calls
+# on (34 × 34)-sized arrays, bound by call overhead rather than arithmetic; the IK step needs
+# three of them. The array versions above stay as the fallback and the tests' reference.
+
+def _stiffness_from_moments(cdof, Y, tau, pairs, mutual, col, G, curvature, S):
+    """S += Gᵀ Wᵀ G + diag(τ·∂G/∂θ) with W[i, j] = ∂τ_j/∂q_i (see `KinematicTerms._stiffness`)."""
+    for k in range(pairs.shape[0]):
+        i, j = pairs[k, 0], pairs[k, 1]
+        w = cdof[i, 0] * Y[0, j] + cdof[i, 1] * Y[1, j] + cdof[i, 2] * Y[2, j]  # T[i, j] = ω_i·Y_j
+        ci, cj = col[i], col[j]
+        v = G[i, ci] * G[j, cj] * w
+        S[cj, ci] += v  # W[i, j] = T[i, j]: i is j or an ancestor of it
+        if not mutual[k]:
+            S[ci, cj] += v  # W[j, i] = T[i, j]: j is a strict descendant of i
+    for j in range(col.shape[0]):
+        S[col[j], col[j]] += tau[j] * curvature[j, col[j]]
+
+
+def _point_moments(J, idx, F, Y, tau):
+    """Y[:, j] += Σ_p J_p[:, j] × F_p and τ_j += Σ_p F_p·J_p[:, j] over the points idx."""
+    for r in range(idx.shape[0]):
+        p = idx[r]
+        f0, f1, f2 = F[r, 0], F[r, 1], F[r, 2]
+        for j in range(J.shape[2]):
+            a0, a1, a2 = J[p, 0, j], J[p, 1, j], J[p, 2, j]
+            Y[0, j] += a1 * f2 - a2 * f1
+            Y[1, j] += a2 * f0 - a0 * f2
+            Y[2, j] += a0 * f1 - a1 * f0
+            tau[j] += a0 * f0 + a1 * f1 + a2 * f2
+
+
+def _force_kernel(cdof, J, idx, F, pairs, mutual, col, G, curvature, S):
+    nv = J.shape[2]
+    Y = np.zeros((3, nv))
+    tau = np.zeros(nv)
+    _point_moments(J, idx, F, Y, tau)
+    _stiffness_from_moments(cdof, Y, tau, pairs, mutual, col, G, curvature, S)
+
+
+def _gravity_kernel(cdof, com_offset, dof_mass, g, J, n_contacts, load_wrench, pairs, mutual, col, G, curvature, S):
+    nv = cdof.shape[0]
+    Y = np.zeros((3, nv))
+    tau = np.zeros(nv)
+    for j in range(nv):
+        w0, w1, w2 = cdof[j, 0], cdof[j, 1], cdof[j, 2]
+        r0, r1, r2 = com_offset[j, 0], com_offset[j, 1], com_offset[j, 2]
+        m = dof_mass[j]
+        v0 = m * (cdof[j, 3] + w1 * r2 - w2 * r1)  # V_j = M_j (v_j + ω_j × r_j)
+        v1 = m * (cdof[j, 4] + w2 * r0 - w0 * r2)
+        v2 = m * (cdof[j, 5] + w0 * r1 - w1 * r0)
+        Y[0, j] = v1 * g[2] - v2 * g[1]
+        Y[1, j] = v2 * g[0] - v0 * g[2]
+        Y[2, j] = v0 * g[1] - v1 * g[0]
+        tau[j] = g[0] * v0 + g[1] * v1 + g[2] * v2
+    nl = load_wrench.shape[0]
+    if nl:
+        idx = np.arange(n_contacts, n_contacts + nl)
+        _point_moments(J, idx, load_wrench, Y, tau)
+    _stiffness_from_moments(cdof, Y, tau, pairs, mutual, col, G, curvature, S)
+
+
+def _contracted_kernel(cdof, J, idx, nu, pairs, mutual, col, G, curvature, out):
+    """out[p, :, c] = Σ_a ν_a ∂J_θ[p, :, a]/∂θ_c (see `contracted_point_derivatives`)."""
+    nv = J.shape[2]
+    P = idx.shape[0]
+    u = np.empty(nv)
+    for j in range(nv):
+        u[j] = G[j, col[j]] * nu[col[j]]
+    S1 = np.zeros((P, 3, nv))  # Σ_{j: i anc j} u_j J_j
+    S2 = np.zeros((3, nv))  # Σ_{j strict anc i} u_j ω_j
+    for k in range(pairs.shape[0]):
+        i, j = pairs[k, 0], pairs[k, 1]
+        uj = u[j]
+        if uj != 0.0:
+            for r in range(P):
+                p = idx[r]
+                S1[r, 0, i] += uj * J[p, 0, j]
+                S1[r, 1, i] += uj * J[p, 1, j]
+                S1[r, 2, i] += uj * J[p, 2, j]
+        if not mutual[k]:
+            ui = u[i]
+            S2[0, j] += ui * cdof[i, 0]
+            S2[1, j] += ui * cdof[i, 1]
+            S2[2, j] += ui * cdof[i, 2]
+    for r in range(P):
+        p = idx[r]
+        for i in range(nv):
+            a0, a1, a2 = cdof[i, 0], cdof[i, 1], cdof[i, 2]
+            s0, s1, s2 = S1[r, 0, i], S1[r, 1, i], S1[r, 2, i]
+            t0, t1, t2 = S2[0, i], S2[1, i], S2[2, i]
+            j0, j1, j2 = J[p, 0, i], J[p, 1, i], J[p, 2, i]
+            c = col[i]
+            gi = G[i, c]
+            ki = curvature[i, c] * nu[c]
+            out[r, 0, c] += gi * (a1 * s2 - a2 * s1 + t1 * j2 - t2 * j1) + ki * j0
+            out[r, 1, c] += gi * (a2 * s0 - a0 * s2 + t2 * j0 - t0 * j2) + ki * j1
+            out[r, 2, c] += gi * (a0 * s1 - a1 * s0 + t0 * j1 - t1 * j0) + ki * j2
+
+
+if numba is not None:
+    _stiffness_from_moments = numba.njit(cache=True)(_stiffness_from_moments)
+    _point_moments = numba.njit(cache=True)(_point_moments)
+    _force_kernel = numba.njit(cache=True)(_force_kernel)
+    _gravity_kernel = numba.njit(cache=True)(_gravity_kernel)
+    _contracted_kernel = numba.njit(cache=True)(_contracted_kernel)
 
 
 def _moments(J: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -310,6 +310,13 @@ class Model:
             self.G0[:6, :6] = np.eye(6)
         for k, dof in enumerate(self._jdof):
             self.G0[dof, self.n_root + k] = 1.0
+        # The one coordinate each dof follows: its own, or the master of its joint equality.
+        self._dof_coord = np.argmax(self.G0 != 0, axis=1)
+        self._dof_coord[self._dep_dof] = self._dep_col
+        covered = (self.G0 != 0).any(axis=1)
+        covered[self._dep_dof] = True
+        if not covered.all():  # a dof that follows no coordinate: the contractions use the dense G
+            self._dof_coord = None
         self.lower = np.full(self.n, -np.inf)
         self.upper = np.full(self.n, np.inf)
         self.set_joint_limits(self.joint_limits)
@@ -842,7 +849,7 @@ class Model:
         kin = KinematicTerms(G=G, curvature=curvature, cdof=d.cdof.copy(), com_offset=off, dof_mass=self._dof_mass,
                              anc=self._dof_anc, J_points=J_pts, w_points=w_pts, n_contacts=k,
                              load_wrench=np.array(load_F).reshape(-1, 3), gravity=gvec,
-                             point_dofs=self._point_dofs, point_anc=self._point_anc)
+                             point_dofs=self._point_dofs, point_anc=self._point_anc, dof_coord=self._dof_coord)
         st = State(q=q.copy(), qpos=qpos, G=G, length=length, B=B, f_min=f_min, f_max=f_max,
                    df_min_dL=dmin, df_max_dL=dmax, com=com_sum / mass, J_com=Jcom_sum / mass,
                    total_mass=mass, tau_gravity=tau, contact_pos=cpos, J_contact=Jcon, kinematic_terms=kin)
