@@ -269,3 +269,73 @@ def test_effort_gradient_matches_central_differences_of_the_cost(model, stand, s
         checked += 1
     assert checked >= 12
     assert np.abs(g[:3]).max() == 0  # root translations change nothing
+
+
+def _quadprog_forces(s, st, mask):
+    A, b, lo, up, _, nm = s.problem(st, mask)
+    h = s._hessian(A.shape[1], nm)
+    fin = np.isfinite(up)
+    n = A.shape[1]
+    C = np.hstack([A.T, np.eye(n), -np.eye(n)[:, fin]])
+    return quadprog.solve_qp(np.diag(h), np.zeros(n), C, np.concatenate([b, lo, -up[fin]]), meq=A.shape[0])[0]
+
+
+@pytest.mark.parametrize("corrections", [0, 4])
+def test_corrected_warm_active_sets_give_the_optimum_along_a_squat(model, corrections, monkeypatch):
+    """Along a squat the warm active set is checked and, where one or two bounds changed (when
+    the kernel may correct it), corrected by the compiled kernel: each such solution equals
+    quadprog's (a second solver) and a cold daqp solve; the corrections happen when allowed."""
+    from muscleik import statics as S
+
+    monkeypatch.setattr(S, "ACTIVE_SET_CORRECTIONS", corrections)
+    s = Statics(model)
+    q0, q1 = model.standing_posture(), model.squat_posture(0.12)
+    used = []
+    for k in range(60):
+        q = model.integrate(q0, model.difference(q1, q0) * k / 59)
+        q[2] += max(0.0, -model.evaluate(q).contact_pos[:, 2].min())
+        st = model.evaluate(q)
+        mask = s.contact_mask(st)
+        r = s.solve(st, mask)
+        if not r.feasible or s.active_set_corrections < 0:
+            continue
+        used.append(s.active_set_corrections)
+        x = _quadprog_forces(s, st, mask)
+        cold = Statics(model).solve(st, mask, warm=False)
+        scale = max(1.0, np.abs(x).max())
+        assert np.abs(r.x - x).max() <= 1e-6 * scale
+        assert np.abs(r.x - cold.x).max() <= 1e-7 * scale
+        assert np.abs(model.evaluate(q).B @ r.forces + (st.J_contact.transpose(0, 2, 1) @ r.contact_forces[:, :, None])[..., 0].sum(0)
+                      - st.tau_required).max() <= 1e-9 * np.abs(st.tau_required).max()
+    assert len(used) >= (45 if corrections else 30) and max(used) == min(corrections, max(used)), used
+    if corrections:
+        assert max(used) >= 1, used
+
+
+def test_the_active_set_kernel_corrects_a_wrong_guess_and_can_refuse_it(model, squat):
+    """From a guess with bounds wrongly freed and wrongly fixed, the kernel reaches the optimum
+    with corrections; allowed none, it refuses the same guess (the KKT check can fail)."""
+    from muscleik import statics as S
+
+    s = Statics(model)
+    st = model.evaluate(squat)
+    mask = s.contact_mask(st)
+    r = s.solve(st, mask, warm=False)
+    A, b, lo, up, _, nm = s.problem(st, mask)
+    h = s._hessian(A.shape[1], nm)
+    fixed = (r.sense[: A.shape[1]] & S._ACTIVE) != 0
+    at_lo = fixed & ((r.sense[: A.shape[1]] & S._LOWER) != 0)
+    assert fixed[:nm].sum() >= 2
+    out = S._active_set_kernel(A, b, lo, up, h, fixed, at_lo, S.ACTIVE_SET_TOL, 4)
+    assert out[0] == 0 and np.abs(out[1] - r.x).max() <= 1e-7 * np.abs(r.x).max()
+    wrong, wrong_lo = fixed.copy(), at_lo.copy()
+    on = np.flatnonzero(fixed[:nm])[:2]
+    wrong[on] = False  # two active muscle bounds let go
+    off = np.flatnonzero(~fixed[:nm])[:1]
+    wrong[off], wrong_lo[off] = True, True  # a free muscle pinned to its lower bound
+    refused = S._active_set_kernel(A, b, lo, up, h, wrong, wrong_lo, S.ACTIVE_SET_TOL, 0)
+    assert refused[0] == -1
+    fixed_up = S._active_set_kernel(A, b, lo, up, h, wrong, wrong_lo, S.ACTIVE_SET_TOL, 4)
+    assert fixed_up[0] >= 1
+    np.testing.assert_allclose(fixed_up[1], r.x, rtol=0, atol=1e-7 * np.abs(r.x).max())
+    np.testing.assert_array_equal(fixed_up[3], fixed)

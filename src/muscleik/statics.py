@@ -30,6 +30,11 @@ import numpy as np
 import scipy.linalg
 import scipy.linalg.lapack
 
+try:  # the compiled active-set solve (a dependency); `Statics._on_active_set` is its array version
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
+
 from muscleik.kinematics import KinematicTerms
 from muscleik.paths import MuscleHessians
 from muscleik.model import GRAVITY, SIDE_NAMES, SIDES, Model, State
@@ -49,6 +54,8 @@ _EQ = 5  # daqp sense: equality
 WORKSPACE_ITER_LIMIT = 1000
 WORKSPACE_MAX_FAILURES = 3
 _ACTIVE, _LOWER = 1, 2
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
 
 
 class StaticsError(RuntimeError):
@@ -61,6 +68,11 @@ def pyramid_basis(mu: float = FRICTION) -> np.ndarray:
 
 
 ACTIVE_SET_TOL = 1e-9  # relative: bound, row and multiplier-sign violations a warm active set may have to be accepted
+# A warm active set that is not optimal is corrected in place this many times (every bound the
+# solution crosses fixed, every bound with a wrong-sign multiplier freed, at once) before daqp
+# is asked: along a path of postures the optimum's active set differs from the last one by one
+# or two bounds, and a correction costs one small factorisation, not daqp's setup.
+ACTIVE_SET_CORRECTIONS = 0
 
 
 @dataclass(frozen=True)
@@ -278,6 +290,148 @@ class ProblemDerivatives:
         return dx
 
 
+# ---------------------------------------------------------------------- compiled active-set solve
+# Why by hand: daqp (the solver of record, and the fallback of every attempt here) spends most of a
+# warm solve on its setup (a factorisation of the whole Hessian and of the constraint products),
+# ≈ 100–250 µs, where the optimum along a path of postures is the last active set, or that set
+# with one or two bounds changed. This kernel only checks and corrects such a guess: a solution
+# is returned only when it meets the QP's KKT conditions (sufficient for this strictly convex
+# problem, so it is the optimum daqp would reach), else the caller asks daqp.
+
+def _cholesky(S, L):
+    """L Lᵀ = S (lower L written into L, its upper part zeroed); False when S is not positive definite."""
+    n = S.shape[0]
+    for j in range(n):
+        for i in range(j):
+            L[i, j] = 0.0
+        d = S[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        d = np.sqrt(d)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            v = S[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / d
+    return True
+
+
+def _cholesky_solve(L, r):
+    """y with L Lᵀ y = r."""
+    n = L.shape[0]
+    y = r.copy()
+    for i in range(n):
+        v = y[i]
+        for k in range(i):
+            v -= L[i, k] * y[k]
+        y[i] = v / L[i, i]
+    for i in range(n - 1, -1, -1):
+        v = y[i]
+        for k in range(i + 1, n):
+            v -= L[k, i] * y[k]
+        y[i] = v / L[i, i]
+    return y
+
+
+def _active_set_kernel(A, b, lower, upper, h, fixed0, at_lo0, tol, corrections):
+    """min ½ Σ h x² s.t. A x = b, lower ≤ x ≤ upper, from a guess of the bounds that are active
+    (`fixed0`, at the lower one where `at_lo0`). On a fixed set the problem is equality-
+    constrained: x_F = −H_F⁻¹ A_Fᵀ ν with S ν = −(b − A_X x_X), S = A_F H_F⁻¹ A_Fᵀ (Cholesky),
+    refined twice on A x = b. The KKT conditions — free unknowns inside their bounds, fixed
+    ones' multipliers of the right sign, both with the relative margin `tol` — decide; where they
+    fail, every crossed bound is fixed and every wrong-sign one freed, and the set is tried again
+    (at most `corrections` times). Returns (corrections used, or −1 for none found; x; ν; the
+    fixed set; g = H x + Aᵀν; the Cholesky factor; A_F H_F⁻¹; A_F)."""
+    ne, nx = A.shape
+    fixed = fixed0.copy()
+    at_lo = at_lo0.copy()
+    x = np.zeros(nx)
+    nu = np.zeros(ne)
+    g = np.zeros(nx)
+    L = np.zeros((ne, ne))
+    for it in range(corrections + 1):
+        nf = 0
+        for k in range(nx):
+            if not fixed[k]:
+                nf += 1
+        free = np.empty(nf, np.int64)
+        Af = np.empty((ne, nf))
+        AfH = np.empty((ne, nf))
+        r = b.copy()
+        j = 0
+        ok = True
+        for k in range(nx):
+            if fixed[k]:
+                v = lower[k] if at_lo[k] else upper[k]
+                if not np.isfinite(v):
+                    ok = False
+                    break
+                x[k] = v
+                for e in range(ne):
+                    r[e] -= A[e, k] * v
+            else:
+                free[j] = k
+                hi = 1.0 / h[k]
+                for e in range(ne):
+                    Af[e, j] = A[e, k]
+                    AfH[e, j] = A[e, k] * hi
+                j += 1
+        if not ok:
+            return -1, x, nu, fixed, g, L, AfH, Af
+        S = AfH @ Af.T
+        if not _cholesky(S, L):
+            return -1, x, nu, fixed, g, L, AfH, Af
+        nu = -_cholesky_solve(L, r)
+        xf = -(AfH.T @ nu)
+        for j in range(nf):
+            x[free[j]] = xf[j]
+        for _ in range(2):  # iterative refinement: the normal equations lose digits
+            e = b - A @ x
+            dnu = -_cholesky_solve(L, e)
+            nu += dnu
+            dx = AfH.T @ dnu
+            for j in range(nf):
+                x[free[j]] -= dx[j]
+        g = h * x + A.T @ nu
+        gmax = 1.0
+        for k in range(nx):
+            if abs(g[k]) > gmax:
+                gmax = abs(g[k])
+        scale = tol * gmax
+        changed = False
+        new_fixed = fixed.copy()
+        new_lo = at_lo.copy()
+        for k in range(nx):
+            if fixed[k]:
+                if (at_lo[k] and g[k] < scale) or (not at_lo[k] and g[k] > -scale):
+                    new_fixed[k] = False  # wrong-sign multiplier: the bound lets go
+                    changed = True
+            else:
+                lo, up = lower[k], upper[k]
+                if np.isfinite(lo) and x[k] - lo < tol * max(1.0, abs(lo)):
+                    new_fixed[k] = True
+                    new_lo[k] = True
+                    changed = True
+                elif np.isfinite(up) and up - x[k] < tol * max(1.0, abs(up)):
+                    new_fixed[k] = True
+                    new_lo[k] = False
+                    changed = True
+        if not changed:
+            return it, x, nu, fixed, g, L, AfH, Af
+        fixed = new_fixed
+        at_lo = new_lo
+    return -1, x, nu, fixed, g, L, AfH, Af
+
+
+if numba is not None:
+    _cholesky = numba.njit(cache=True)(_cholesky)
+    _cholesky_solve = numba.njit(cache=True)(_cholesky_solve)
+    _active_set_kernel = numba.njit(cache=True)(_active_set_kernel)
+
+
 class Statics:
     """Static optimisation on a `Model`; keeps the last active set to warm-start the next solve."""
 
@@ -310,6 +464,7 @@ class Statics:
         self._daqp_models: dict = {}  # (unknowns, rows) -> (daqp workspace, its Hessian diagonal, the Hessian array)
         self._daqp_stale: dict = {}  # (unknowns, rows) -> workspace failures in a row that a fresh solve rescued
         self._daqp_workspace_failed = None
+        self.active_set_corrections = -1  # corrections the last solve's active-set kernel made (−1: not solved by it)
         self._setup_branches()
 
     # ------------------------------------------------------------------ problem data
@@ -484,12 +639,80 @@ class Statics:
         C, dvec = self._ineq(st, mask, nx, nm)
         key = (self.ground, nx, mask.tobytes(), rw is not None)
         ne = A.shape[0]
-        sense = np.zeros(nx + ne + len(dvec), dtype=np.int32)
+        ns = nx + ne + len(dvec)
+        sense = np.zeros(ns, dtype=np.int32)
         sense[nx:nx + ne] = _EQ
-        if warm and self._warm is not None and self._warm[0] == key and len(self._warm[1]) == len(sense):
+        if warm and self._warm is not None and self._warm[0] == key and len(self._warm[1]) == ns:
             sense[:nx] = self._warm[1][:nx]
             sense[nx + ne:] = self._warm[1][nx + ne:]
-        bounds_ok = bool((lower <= upper + 1e-9).all()) and bool((dvec >= -1e-9).all())
+        bounds_ok = bool((lower <= upper + 1e-9).all()) and (not len(dvec) or bool((dvec >= -1e-9).all()))
+        ok = False
+        kkt = None
+        self.active_set_corrections = -1
+        if warm and bounds_ok and sense[:nx].any() and self.ground == "contact":
+            if numba is not None and not len(dvec):
+                kkt = self._on_active_set_compiled(st.q, A, b, lower, upper, h, sense, nx, ne)
+            else:
+                kkt = self._on_active_set(st.q, A, b, C, dvec, lower, upper, h, sense, nx, ne)
+        if kkt is not None:
+            x, lam = kkt.x, kkt.lam
+            residual = float(np.abs(A @ x - b).max())
+            ok = True
+        else:
+            x, lam, residual, ok, flag = self._daqp_chain(A, b, C, dvec, lower, upper, h, H, sense, nx, ne,
+                                                          bounds_ok)
+        ms = (time.perf_counter() - t0) * 1e3
+        if not ok:
+            self._warm = None
+            return self._infeasible(st, mask, A, b, lower, upper, rows, nm, ms, flag)
+        new_sense = sense.copy()
+        if kkt is not None and not len(dvec):
+            # the kernel's own active set: its free unknowns are inside their bounds by the
+            # margin, its fixed ones exactly on them
+            at_lo = kkt.fixed & (x == lower)
+            at_up = kkt.fixed & ~at_lo
+        else:
+            tol = 1e-9
+            fin_lo, fin_up = np.isfinite(lower), np.isfinite(upper)
+            lo0, up0 = np.where(fin_lo, lower, 0.0), np.where(fin_up, upper, 0.0)
+            at_lo = fin_lo & (np.abs(x - lo0) <= tol * np.maximum(1.0, np.abs(lo0)))
+            at_up = fin_up & (np.abs(x - up0) <= tol * np.maximum(1.0, np.abs(up0))) & ~at_lo
+        new_sense[:nx] = np.where(at_lo, _ACTIVE | _LOWER, np.where(at_up, _ACTIVE, 0))
+        if len(dvec):
+            new_sense[nx + ne:] = np.where(np.abs(C @ x - dvec) <= 1e-7 * np.maximum(1, np.abs(dvec)), _ACTIVE, 0)
+        self._warm = (key, new_sense)
+        if kkt is not None and not np.array_equal(new_sense, sense) and len(dvec):
+            kkt = None  # an unknown ended on its bound: the factorisation is not that of the result's active set
+        if kkt is not None and not np.array_equal(kkt.fixed, at_lo | at_up):
+            kkt = None
+        res_f = res_m = _ZERO3
+        nr = m.n_root if rw is not None else 0
+        if rw is not None:
+            Rroot = np.zeros(9)
+            mujoco.mju_quat2Mat(Rroot, st.qpos[3:7])
+            res_f = x[nx - 6: nx - 3].copy()
+            res_m = Rroot.reshape(3, 3) @ x[nx - 3:]  # free-joint rotation rows are body-frame moments
+        k = len(m.contacts)
+        if self.ground == "contact":
+            cf = np.zeros((k, 3))
+            beta = x[nm:nx - nr].reshape(-1, 4)
+            bmask = mask & ~self._is_heel if self.heel_spring > 0 else mask
+            cf[bmask] = beta @ self.D.T
+            if self.heel_spring > 0:
+                cf += self.heel_spring_forces(st)
+            base_res = np.zeros(m.n_root)
+        else:
+            cf = self.prescribed_contact_forces(st, mask)
+            tau_c = np.einsum("kin,ki->n", st.J_contact, cf)
+            base_res = (st.B @ x[:nm] + tau_c - st.tau_required)[: m.n_root]
+        return StaticsResult(True, x[:nm].copy(), mask.copy(), cf, residual, base_res, self.ground, "optimal",
+                             active_lower=at_lo[:nm], active_upper=at_up[:nm], solve_ms=ms,
+                             cost=float(0.5 * (h @ (x * x))), residual_force=res_f, residual_moment=res_m,
+                             x=x, multipliers=lam, sense=new_sense, demand=demand, residual_weight=rw,
+                             system=(st.q, A, b, C, dvec), kkt=kkt)
+
+    def _daqp_chain(self, A, b, C, dvec, lower, upper, h, H, sense, nx, ne, bounds_ok):
+        """daqp's attempts on a problem the warm active set did not solve: (x, λ, residual, ok, flag)."""
         if len(dvec):
             AC = np.vstack([A, C])
             bu = np.concatenate([upper, b, dvec])
@@ -499,14 +722,6 @@ class Statics:
         cold = sense.copy()
         cold[:nx] = 0
         cold[nx + ne:] = 0
-        ok = False
-        kkt = None
-        if warm and bounds_ok and sense[:nx].any() and self.ground == "contact":
-            kkt = self._on_active_set(st.q, A, b, C, dvec, lower, upper, h, sense, nx, ne)
-        if kkt is not None:
-            x, lam = kkt.x, kkt.lam
-            residual = float(np.abs(A @ x - b).max())
-            ok = True
         # Warm start first; then cold; then daqp's proximal-point iterations, which cope with the
         # near-degenerate problems (many contact edges) where the plain dual active set stalls;
         # last the same QP in unknowns scaled to unit cost (y = √h x), better conditioned when
@@ -519,7 +734,9 @@ class Statics:
         # and every problem the uncapped chain solves is still solved (the same strictly convex QP).
         capped = {"iter_limit": WORKSPACE_ITER_LIMIT}
         chain = ((cold, {}, False), (cold, {"eps_prox": 1e-6}, False), (cold, {}, True))
-        attempts = () if ok else (((sense, {}, False),) + tuple((a, {**st_, **capped}, sc_) for a, st_, sc_ in chain) + chain)
+        attempts = ((sense, {}, False),) + tuple((a, {**st_, **capped}, sc_) for a, st_, sc_ in chain) + chain
+        x = lam = None
+        residual, ok, flag = float("inf"), False, 0
         for attempt_sense, settings, scaled in attempts:
             if scaled:
                 sc = 1.0 / np.sqrt(h)
@@ -533,60 +750,18 @@ class Statics:
                 x, fval, flag, info = daqp.solve(H, np.zeros(nx), AC, bu, bl, attempt_sense, **settings)
             ok = flag == 1 and bounds_ok
             if ok:
-                res = residual = float(np.abs(A @ x - b).max())
+                residual = float(np.abs(A @ x - b).max())
                 scale = max(1.0, np.abs(b).max())
                 viol = max(0.0, (lower - x).max(), (x - upper).max(), (C @ x - dvec).max(initial=0.0))
-                ok = res <= 1e-6 * scale and viol <= 1e-6 * max(1.0, np.abs(upper[np.isfinite(upper)]).max())
+                ok = residual <= 1e-6 * scale and viol <= 1e-6 * max(1.0, np.abs(upper[np.isfinite(upper)]).max())
             if ok or not bounds_ok:
                 break
         if ok and self._daqp_workspace_failed is not None:
             key_ws = self._daqp_workspace_failed
             self._daqp_stale[key_ws] = self._daqp_stale.get(key_ws, 0) + 1
-        k = len(m.contacts)
-        cf = np.zeros((k, 3))
-        ms = (time.perf_counter() - t0) * 1e3
-        if self.ground == "prescribed":
-            cf = self.prescribed_contact_forces(st, mask)
-        if not ok:
-            self._warm = None
-            return self._infeasible(st, mask, A, b, lower, upper, rows, nm, ms, flag)
-        if kkt is None:
+        if ok:
             lam = np.asarray(info["lam"])
-        new_sense = sense.copy()
-        tol = 1e-9
-        fin_lo, fin_up = np.isfinite(lower), np.isfinite(upper)
-        lo0, up0 = np.where(fin_lo, lower, 0.0), np.where(fin_up, upper, 0.0)
-        at_lo = fin_lo & (np.abs(x - lo0) <= tol * np.maximum(1.0, np.abs(lo0)))
-        at_up = fin_up & (np.abs(x - up0) <= tol * np.maximum(1.0, np.abs(up0))) & ~at_lo
-        new_sense[:nx] = 0
-        new_sense[:nx][at_lo] = _ACTIVE | _LOWER
-        new_sense[:nx][at_up] = _ACTIVE
-        if len(dvec):
-            new_sense[nx + ne:] = np.where(np.abs(C @ x - dvec) <= 1e-7 * np.maximum(1, np.abs(dvec)), _ACTIVE, 0)
-        self._warm = (key, new_sense)
-        if kkt is not None and not np.array_equal(new_sense, sense):
-            kkt = None  # a free unknown ended on its bound: the factorisation is not that of the result's active set
-        res_f, res_m = np.zeros(3), np.zeros(3)
-        nr = m.n_root if rw is not None else 0
-        if rw is not None:
-            Rroot = np.zeros(9)
-            mujoco.mju_quat2Mat(Rroot, st.qpos[3:7])
-            res_f = x[nx - 6: nx - 3].copy()
-            res_m = Rroot.reshape(3, 3) @ x[nx - 3:]  # free-joint rotation rows are body-frame moments
-        if self.ground == "contact":
-            beta = x[nm:nx - nr].reshape(-1, 4)
-            bmask = mask & ~self._is_heel if self.heel_spring > 0 else mask
-            cf[np.flatnonzero(bmask)] = beta @ self.D.T
-            cf += self.heel_spring_forces(st)
-            base_res = np.zeros(m.n_root)
-        else:
-            tau_c = np.einsum("kin,ki->n", st.J_contact, cf)
-            base_res = (st.B @ x[:nm] + tau_c - st.tau_required)[: m.n_root]
-        return StaticsResult(True, x[:nm].copy(), mask.copy(), cf, residual, base_res, self.ground, "optimal",
-                             active_lower=at_lo[:nm], active_upper=at_up[:nm], solve_ms=ms,
-                             cost=float(0.5 * np.sum(h * x * x)), residual_force=res_f, residual_moment=res_m,
-                             x=x, multipliers=lam, sense=new_sense, demand=demand, residual_weight=rw,
-                             system=(st.q, A, b, C, dvec), kkt=kkt)
+        return x, lam, residual, ok, flag
 
     def _daqp_warm(self, H, AC, bu, bl, sense):
         """daqp on a workspace kept per problem size: the Hessian (the same diagonal for every
@@ -674,6 +849,25 @@ class Statics:
         lam[nx:nx + ne] = nu[:ne]
         lam[nx + ne:][act] = nu[ne:]
         return ActiveSetSolution(q, x, lam, fixed, act, Aa, ba, cho, AfH, Af)
+
+    def _on_active_set_compiled(self, q, A, b, lower, upper, h, sense, nx, ne) -> "ActiveSetSolution | None":
+        """`_on_active_set` as one compiled kernel (problems without inequality rows), which also
+        corrects a warm active set that is not optimal (up to ACTIVE_SET_CORRECTIONS times, see
+        `_active_set_kernel`). Every solution it returns meets the same KKT conditions with the
+        same margins, so it is the QP's unique optimum; None hands the problem to daqp.
+        `active_set_corrections` says how many corrections the last accepted solve took."""
+        ws = sense[:nx]
+        fixed = (ws & _ACTIVE) != 0
+        at_lo = fixed & ((ws & _LOWER) != 0)
+        out = _active_set_kernel(A, b, lower, upper, h, fixed, at_lo, ACTIVE_SET_TOL, ACTIVE_SET_CORRECTIONS)
+        changes, x, nu, fixed, g, L, AfH, Af = out
+        if changes < 0:
+            return None
+        self.active_set_corrections = int(changes)
+        lam = np.zeros(len(sense))
+        lam[:nx][fixed] = -g[fixed]
+        lam[nx:nx + ne] = nu
+        return ActiveSetSolution(q, x, lam, fixed, np.zeros(0, bool), A, b, L, AfH, Af)
 
     def _infeasible(self, st, mask, A, b, lower, upper, rows, nm, ms, flag) -> StaticsResult:
         """Least-squares relaxation: which DOFs the muscles (and ground) cannot hold, by how much."""
