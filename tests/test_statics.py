@@ -339,3 +339,36 @@ def test_the_active_set_kernel_corrects_a_wrong_guess_and_can_refuse_it(model, s
     assert fixed_up[0] >= 1
     np.testing.assert_allclose(fixed_up[1], r.x, rtol=0, atol=1e-7 * np.abs(r.x).max())
     np.testing.assert_array_equal(fixed_up[3], fixed)
+
+
+def test_daqp_attempts_are_repeated_uncapped_only_where_the_cap_stopped_them(model, squat, monkeypatch):
+    """The cold attempts run capped, and again with daqp's own limit only where the cap stopped
+    them (exit flag −4): an infeasible problem is not solved twice, and a problem the cap cuts
+    short is still solved. Counted in daqp calls, not time."""
+    import daqp
+
+    from muscleik import statics as S
+
+    calls = []
+    real = daqp.solve
+
+    def counted(*a, **k):
+        out = real(*a, **k)
+        calls.append((out[2], "iter_limit" in k))
+        return out
+
+    monkeypatch.setattr(S.daqp, "solve", counted)
+    heavy = Model(loads=[Load("chest", 2000)])
+    r = Statics(heavy).solve(heavy.evaluate(squat), warm=False)
+    assert not r.feasible
+    fresh = calls[:-1]  # the last call is the least-squares relaxation
+    assert len(fresh) == 3 and all(capped and flag == -1 for flag, capped in fresh), calls
+    # With a cap of one iteration every capped attempt stops at it: the uncapped ones solve it.
+    calls.clear()
+    monkeypatch.setattr(S, "WORKSPACE_ITER_LIMIT", 1)
+    st = model.evaluate(squat)
+    r = Statics(model).solve(st, warm=False)
+    assert r.feasible
+    assert [flag for flag, capped in calls if capped] == [-4, -4, -4] and calls[-1] == (1, False), calls
+    monkeypatch.undo()
+    np.testing.assert_allclose(r.forces, Statics(model).solve(st, warm=False).forces, atol=1e-6)

@@ -54,6 +54,7 @@ _EQ = 5  # daqp sense: equality
 WORKSPACE_ITER_LIMIT = 1000
 WORKSPACE_MAX_FAILURES = 3
 _ACTIVE, _LOWER = 1, 2
+_DAQP_ITERLIMIT = -4  # daqp's exit flag for a solve stopped at its iteration limit
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 
@@ -732,12 +733,20 @@ class Statics:
         # (10⁴ iterations, ≈ 0.14 s; seen on whole stretches of a generated squat's dynamics, where
         # the proximal one also needed 6–10·10³ and the scaled one solved in < 300) costs a tenth,
         # and every problem the uncapped chain solves is still solved (the same strictly convex QP).
+        # An uncapped attempt is made only where its capped twin stopped at the cap (daqp's
+        # EXIT_ITERLIMIT): a capped attempt that ended otherwise (infeasible, cycling) would end
+        # the same way again, iteration for iteration.
         capped = {"iter_limit": WORKSPACE_ITER_LIMIT}
         chain = ((cold, {}, False), (cold, {"eps_prox": 1e-6}, False), (cold, {}, True))
-        attempts = ((sense, {}, False),) + tuple((a, {**st_, **capped}, sc_) for a, st_, sc_ in chain) + chain
+        attempts = ((sense, {}, False, None),) + tuple((a, {**st_, **capped}, sc_, None) for a, st_, sc_ in chain) + \
+            tuple((a, st_, sc_, k + 1) for k, (a, st_, sc_) in enumerate(chain))
         x = lam = None
         residual, ok, flag = float("inf"), False, 0
-        for attempt_sense, settings, scaled in attempts:
+        flags = []
+        for attempt_sense, settings, scaled, twin in attempts:
+            if twin is not None and flags[twin] != _DAQP_ITERLIMIT:
+                continue
+            flags.append(None)
             if scaled:
                 sc = 1.0 / np.sqrt(h)
                 y, fval, flag, info = daqp.solve(np.eye(nx), np.zeros(nx), AC * sc,
@@ -748,6 +757,7 @@ class Statics:
                 x, fval, flag, info = self._daqp_warm(H, AC, bu, bl, sense)
             else:
                 x, fval, flag, info = daqp.solve(H, np.zeros(nx), AC, bu, bl, attempt_sense, **settings)
+            flags[-1] = flag
             ok = flag == 1 and bounds_ok
             if ok:
                 residual = float(np.abs(A @ x - b).max())
