@@ -163,7 +163,10 @@ def test_two_processes_give_the_one_process_result(both, parallel, model):
     seams = s["seams"]
     assert set(seams) == {"first_pass", "final_pass"}
     for name, seam in seams.items():
-        assert not seam["fell_back"] and seam["joint_gap_rad"] < 1e-6, name
+        # both processes solve the seam frame, from different starts: they agree to the
+        # per-frame stop of the predictive drive (targets met after a step, `_predicted_frame`;
+        # ≈ 1e-5 rad on this excerpt), far inside the fallback's SEAM_TOL_RAD (2e-3)
+        assert not seam["fell_back"] and seam["joint_gap_rad"] < 1e-4, name
         assert 0 < seam["frame"] < EXCERPT - 1
         assert seam["steps"][0] > 0 and seam["steps"][1] > 0
     assert seams["first_pass"]["overlap"] > 0 and seams["final_pass"]["overlap"] == 0

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from muscleik.model import SIDES, Model
-from muscleik.retarget.drive import (Tracked, _goal_takes_demand, _rot_angle, approach_goals, between_goals,
-                                     make_ik, track_goals, track_parallel, track_pass)
+from muscleik.retarget.drive import (DEMAND_PASS_TOL_M, Tracked, _goal_takes_demand, _rot_angle, approach_goals,
+                                     between_goals, make_ik, track_goals, track_parallel, track_pass)
 from muscleik.retarget.forces import DynamicsResult, dynamic_statics
 from muscleik.retarget.legs import (leg_cluster_knee, leg_foot_level, leg_knee_table, leg_knee_targets, leg_scale,
                                     leg_symmetry)
@@ -182,7 +182,8 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
         # motion: a minimum-norm pass gives it (the targets fix the posture up to the toes).
         from muscleik import dynamics as dyn
 
-        first, log = track_pass(model, "min_norm", q_ref, goals, opts, statics=False)  # postures only
+        first, log = track_pass(model, "min_norm", q_ref, goals, opts, statics=False,  # postures only
+                                frame_tol=DEMAND_PASS_TOL_M)
         steps["first_pass"] = log["steps"]
         seams["first_pass"] = log.get("seam")
         t = clock()
