@@ -534,3 +534,20 @@ def test_stack_scales_and_orders_rows_as_written_out_row_by_row():
     with pytest.raises(ValueError, match="simple bounds"):
         stack(np.eye(n), np.zeros(n), sets + [Rows(Level.FEET, "late box", np.eye(n), -np.ones(n), np.ones(n), "rad",
                                                    simple=True)])
+
+
+def test_rows_constructor_takes_every_field_in_order():
+    # Rows sets its fields in one call (its own __init__): a field added to the class must be
+    # added there too, in the same order and with the same default.
+    import dataclasses
+    import inspect
+
+    params = list(inspect.signature(Rows.__init__).parameters.values())[1:]
+    fields = dataclasses.fields(Rows)
+    assert [p.name for p in params] == [f.name for f in fields]
+    assert [p.default for p in params] == [inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default
+                                           for f in fields]
+    r = Rows(Level.FEET, "x", np.eye(2), np.zeros(2), np.ones(2), "m", 0.5, True)
+    assert (r.level, r.name, r.unit, r.scale, r.simple) == (Level.FEET, "x", "m", 0.5, True)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.lo = np.zeros(2)

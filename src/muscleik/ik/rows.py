@@ -10,7 +10,7 @@ import numpy as np
 from muscleik.ik.config import Level
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Rows:
     """lo ≤ G Δθ ≤ hi (equalities: lo = hi; one-sided: ±inf), in `unit` ("m", "rad", "N").
 
@@ -27,6 +27,12 @@ class Rows:
     unit: str
     scale: np.ndarray | float = 1.0
     simple: bool = False
+
+    def __init__(self, level: Level, name: str, G: np.ndarray, lo: np.ndarray, hi: np.ndarray, unit: str,
+                 scale: np.ndarray | float = 1.0, simple: bool = False):
+        # The fields above, set in one call: a frozen dataclass's own __init__ sets them one
+        # `object.__setattr__` at a time, and a dozen row sets are made at every IK step.
+        self.__dict__.update(level=level, name=name, G=G, lo=lo, hi=hi, unit=unit, scale=scale, simple=simple)
 
     @staticmethod
     def empty(level: Level, name: str, n: int, unit: str) -> "Rows":

@@ -169,6 +169,17 @@ class LexicographicSolver:
     def solve(self, qp: StackedQP) -> tuple[np.ndarray | None, int]:
         """Δθ of the hierarchy (None when a QP fails outright) and the number of QPs solved."""
         n = qp.H.shape[0]
+        hint = qp.levels.index(self.hint) if self.hint in qp.levels else None
+        nqp = 0
+        all_infeasible = False  # every level at once, held hard, is known to be infeasible
+        if hint is None:
+            # Most steps: every level met by one QP on the rows as stacked.
+            sol = self._hard_stacked(qp.H, qp.f, qp.A, qp.bl, qp.bu)
+            nqp = 1
+            if sol is not None:
+                self.hint = None
+                return sol, nqp
+            all_infeasible = True
         blocks = []  # per level: (G, lo, hi) in solver units
         start = n
         for end in qp.break_points:
@@ -176,12 +187,10 @@ class LexicographicSolver:
             start = end
         lo, hi = qp.bl[:n], qp.bu[:n]
         L = len(blocks)
-        hint = qp.levels.index(self.hint) if self.hint in qp.levels else None
         fixed: list = []
         x = np.zeros(n)
         final = False  # x is the criterion's minimiser over everything fixed so far
         first_unmet = None
-        nqp = 0
         k = 0
         single = False
         relaxed_any = False  # while no level was relaxed, the hard rows so far are a prefix of qp's own stack
@@ -194,8 +203,11 @@ class LexicographicSolver:
 
         while k < L:
             end = k + 1 if single else (hint if hint is not None and k < hint else L)
-            sol = hard(k, end)
-            nqp += 1
+            if all_infeasible and k == 0 and end == L:
+                sol = None  # solved above
+            else:
+                sol = hard(k, end)
+                nqp += 1
             if sol is not None:
                 fixed += blocks[k:end]
                 x, final, k = sol, True, end
@@ -264,9 +276,10 @@ class LexicographicSolver:
         if flag not in _SOLVED or not np.isfinite(x).all():
             return None
         # Accept only verified solutions (daqp has been seen to return non-optimal exits).
-        r = A @ x
-        if len(r) and (np.maximum(bl[len(f):] - r, 0) + np.maximum(r - bu[len(f):], 0)).max() > VERIFY_TOL:
-            return None
+        if len(A):
+            r, n = A @ x, len(f)
+            if max((bl[n:] - r).max(), (r - bu[n:]).max()) > VERIFY_TOL:  # (bl ≤ bu: one side at most)
+                return None
         return np.asarray(x, float)
 
     def _slower(self, H, f, lo, hi, fixed, blocks, k):
@@ -309,22 +322,33 @@ class LexicographicSolver:
         n = len(f)
         G, l, u = block
         m = len(l)
-        Hs = np.zeros((n + m, n + m))
-        Hs[:n, :n] = reg * np.eye(n)
-        Hs[n:, n:] = np.eye(m)
-        fs = np.zeros(n + m)
-        rows, bl, bu = [], [np.concatenate([lo, np.zeros(m)])], [np.concatenate([hi, np.full(m, np.inf)])]
+        nz = n + m
+        Hs = np.zeros((nz, nz))
+        Hs.reshape(-1)[:: nz + 1] = 1.0  # the slacks' weight
+        Hs.reshape(-1)[: n * (nz + 1): nz + 1] = reg  # reg·I on x
+        up, dn = np.flatnonzero(np.isfinite(u)), np.flatnonzero(np.isfinite(l))  # one slack row per finite side (free rows confuse daqp)
+        mf = sum(len(b[1]) for b in fixed)
+        nu, nd = len(up), len(dn)
+        # Rows [fixed | 0], [G | −I] on the finite upper sides, [G | I] on the finite lower ones,
+        # written in place into one array (with bounds: simple bounds x, v ≥ 0 first).
+        A = np.zeros((mf + nu + nd, nz))
+        bl, bu = np.empty(nz + len(A)), np.empty(nz + len(A))
+        bl[:n], bu[:n] = lo, hi
+        bl[n:nz], bu[n:nz] = 0.0, np.inf
+        i = 0
         for Gf, lf, uf in fixed:
-            rows.append(np.hstack([Gf, np.zeros((len(lf), m))]))
-            bl.append(lf)
-            bu.append(uf)
-        I = np.eye(m)
-        up, dn = np.isfinite(u), np.isfinite(l)  # one slack row per finite side (free rows confuse daqp)
-        rows += [np.hstack([G, -I])[up], np.hstack([G, I])[dn]]
-        bl += [np.full(int(up.sum()), -np.inf), l[dn]]
-        bu += [u[up], np.full(int(dn.sum()), np.inf)]
-        A = np.vstack(rows)
-        z, _, flag, _ = daqp.solve(Hs, fs, A, np.concatenate(bu), np.concatenate(bl), np.zeros(n + m + len(A), dtype=np.int32),
+            k = len(lf)
+            A[i:i + k, :n] = Gf
+            bl[nz + i:nz + i + k], bu[nz + i:nz + i + k] = lf, uf
+            i += k
+        A[i:i + nu, :n] = G[up]
+        A[i + np.arange(nu), n + up] = -1.0
+        bl[nz + i:nz + i + nu], bu[nz + i:nz + i + nu] = -np.inf, u[up]
+        i += nu
+        A[i:i + nd, :n] = G[dn]
+        A[i + np.arange(nd), n + dn] = 1.0
+        bl[nz + i:], bu[nz + i:] = l[dn], np.inf
+        z, _, flag, _ = daqp.solve(Hs, np.zeros(nz), A, bu, bl, np.zeros(len(bu), dtype=np.int32),
                                    primal_tol=PRIMAL_TOL, eps_prox=PROX)
         if flag not in _SOLVED or not np.isfinite(z).all():
             return None
