@@ -103,9 +103,13 @@ def test_length_hessians_of_the_exact_muscles_match_central_differences(abdomen)
         assert np.abs(H - dB).max() <= 1e-4 * np.abs(dB).max()
         assert np.abs(H[ex] - dB[ex]).max() <= 1e-4 * np.abs(dB[ex]).max()
         assert np.abs(dB[ex]).max() > 0.02  # the wrapped path is curved: the check is not vacuous
-    # The per-muscle blocks and their contractions (what the statics uses) carry the same blocks.
+    # Right after `evaluate` at q (as in the IK step) the differences start from its moment arms:
+    # the same Hessian. The per-muscle blocks and their contractions (what the statics uses)
+    # carry the same blocks.
+    H0 = abdomen.length_hessian(q)
+    abdomen.evaluate(q)
     Hm = abdomen.length_hessians(q)
-    np.testing.assert_allclose(Hm.dense(), abdomen.length_hessian(q), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Hm.dense(), H0, rtol=0, atol=1e-12)
 
 
 # ---------------------------------------------------------------------- a model made for it

@@ -620,8 +620,7 @@ class Model:
         """Lengths (k,) and moment arms (n, k) of the fit's exact muscles at the posture of `d`
         (whose qpos is set and, for the "model" route, its kinematics run; G taken there)."""
         if self.exact_path_route == "chain":
-            L, J = self._chain(d.qpos)
-            return L, -(J @ G).T
+            return self._chain.moment_arms(d.qpos, G)
         m = self.m
         mujoco.mj_tendon(m, d)
         mujoco.mj_transmission(m, d)
@@ -638,39 +637,51 @@ class Model:
         ex = self.path_fit.exact_muscles
         if len(ex):
             length[ex], B[:, ex] = self._exact_paths(self.d, G)
+            self._exact_last = (q.copy(), B[:, ex].copy())  # what length_hessians at q starts from
         return length, B
 
     def _exact_hessian_blocks(self, q: np.ndarray, blocks: np.ndarray) -> None:
         """Write the exact muscles' ∂²L/∂θ² blocks (over the coordinates each crosses, in the
-        fit's order) into `blocks` (m, D, D): forward differences of MuJoCo's moment arms."""
+        fit's order) into `blocks` (m, D, D): forward differences of MuJoCo's moment arms, one
+        pass per coordinate they cross (from the moment arms `evaluate` gave at q, when it did)."""
         fit = self.path_fit
         ex, ec = fit.exact_muscles, fit.exact_coords
-        d = getattr(self, "_fd_data", None)
-        if d is None:
-            d = self._fd_data = mujoco.MjData(self.m)
+        if getattr(self, "_fd_data", None) is None:
+            self._fd_data = mujoco.MjData(self.m)
+            self._fd_cols = sorted({int(c) for c in ec.ravel() if c < self.n})
+            pos = {c: j for j, c in enumerate(self._fd_cols)}
+            self._fd_index = [np.array([pos[int(c)] for c in row if c < self.n], int) for row in ec]
+        d, cols = self._fd_data, self._fd_cols
+        masters = set(self._dep_col.tolist())
         q = self.check_posture(q)
+        qpos, G = self.full_qpos(q), self.coupling(q)
 
-        chain = self.exact_path_route == "chain"
-
-        def moment_arms(qq):
-            d.qpos[:] = self.full_qpos(qq)
-            if not chain:
+        def moment_arms(qp, Gc):  # (n, k) at the full qpos qp
+            d.qpos[:] = qp
+            if self.exact_path_route != "chain":
                 mujoco.mj_kinematics(self.m, d)
                 mujoco.mj_comPos(self.m, d)
-            return self._exact_paths(d, self.coupling(qq))[1]  # (n, k)
+            return self._exact_paths(d, Gc)[1]
 
+        last = getattr(self, "_exact_last", None)
+        B0 = last[1] if last is not None and np.array_equal(last[0], q) else moment_arms(qpos, G)
         h = self.EXACT_HESSIAN_STEP
-        B0 = moment_arms(q)
-        cols = sorted({int(c) for c in ec.ravel() if c < self.n})
-        dB = {}
-        for c in cols:
-            e = np.zeros(self.n)
-            e[c] = h
-            dB[c] = (moment_arms(self.integrate(q, e)) - B0) / h  # (n, k): ∂B/∂θ_c
+        dB = np.empty((len(cols), self.n, len(ex)))  # dB[j] = ∂B/∂θ_cols[j]
+        for j, c in enumerate(cols):
+            if c in masters:  # dependents and G move with it
+                e = np.zeros(self.n)
+                e[c] = h
+                qq = self.integrate(q, e)
+                qp, Gc = self.full_qpos(qq), self.coupling(qq)
+            else:
+                qp, Gc = qpos.copy(), G
+                qp[self._jqpos[c - self.n_root]] += h
+            dB[j] = (moment_arms(qp, Gc) - B0) / h
+        dBc = dB[:, cols]  # (j, s, k): ∂B[cols[s], k]/∂θ_cols[j]
         for k, i in enumerate(ex):
-            cs = [int(c) for c in ec[k] if c < self.n]
-            blk = np.array([[-dB[t][s, k] for t in cs] for s in cs])  # ∂²L_i/∂θ_s∂θ_t
-            blocks[i, : len(cs), : len(cs)] = 0.5 * (blk + blk.T)
+            idx = self._fd_index[k]
+            blk = -dBc[np.ix_(idx, idx)][:, :, k].T  # [s, t] = −∂B_s/∂θ_t = ∂²L/∂θ_s∂θ_t
+            blocks[i, : len(idx), : len(idx)] = 0.5 * (blk + blk.T)
 
     def _body_id(self, name: str) -> int:
         bid = self._body_ids.get(name)

@@ -705,25 +705,43 @@ class ChainPaths:
         except Exception as e:
             raise PathFitError(f"the muscles' chain model does not compile: {e}") from None
         self.data = mujoco.MjData(self.model)
-        self._tenJ = np.zeros((self.model.ntendon, self.model.nv))
-        self._sparse = (self.model.ten_J_rownnz, self.model.ten_J_rowadr, self.model.ten_J_colind)
+        mm, d = self.model, self.data
+        self._tenJ = np.zeros((mm.ntendon, mm.nv))
+        rows = np.repeat(np.arange(mm.ntendon), mm.ten_J_rownnz)
+        cols = np.concatenate([mm.ten_J_colind[a: a + k] for a, k in zip(mm.ten_J_rowadr, mm.ten_J_rownnz)])
+        self._flat = rows * mm.nv + cols
+        self._src = np.concatenate([np.arange(a, a + k) for a, k in zip(mm.ten_J_rowadr, mm.ten_J_rownnz)])
+        self._qpos, self._length, self._ten_J = d.qpos, d.ten_length, d.ten_J  # views of the data
         self.qpos_index = np.array(qadr, int)
         self.dof_index = np.array(dadr, int)
         self.gear = m.actuator_gear[actuators, 0].copy()
+        self._unit_gear = bool((self.gear == 1.0).all())
         self.nv = m.nv
         self._check(m, actuators, check_postures, seed)
 
+    def _pass(self, qpos: np.ndarray) -> np.ndarray:
+        """Kinematics and tendons of the small model at the full model's qpos; returns the
+        tendons' ∂L/∂q (k, its own dofs), gear included (lengths in self._length)."""
+        mm, d = self.model, self.data
+        np.take(qpos, self.qpos_index, out=self._qpos)
+        mujoco.mj_kinematics(mm, d)
+        mujoco.mj_comPos(mm, d)  # the tendon Jacobians use the dofs' motion axes
+        mujoco.mj_tendon(mm, d)
+        self._tenJ.ravel()[self._flat] = self._ten_J[self._src]  # the model's fixed sparsity pattern
+        return self._tenJ if self._unit_gear else self.gear[:, None] * self._tenJ
+
     def __call__(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lengths (k,) and ∂L/∂q (k, nv of the full model) at the full model's qpos."""
-        mm, d = self.model, self.data
-        d.qpos[:] = qpos[self.qpos_index]
-        mujoco.mj_kinematics(mm, d)
-        mujoco.mj_comPos(mm, d)
-        mujoco.mj_tendon(mm, d)
-        mujoco.mju_sparse2dense(self._tenJ, d.ten_J, *self._sparse)
+        Jc = self._pass(qpos)
         J = np.zeros((len(self.gear), self.nv))
-        J[:, self.dof_index] = self.gear[:, None] * self._tenJ
-        return self.gear * d.ten_length, J
+        J[:, self.dof_index] = Jc
+        return self.gear * self._length, J
+
+    def moment_arms(self, qpos: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lengths (k,) and moment arms −(∂L/∂q · G)ᵀ (n, k) at the full model's qpos, G = ∂q/∂θ
+        of the full model there."""
+        Jc = self._pass(qpos)
+        return self.gear * self._length, -(Jc @ G[self.dof_index]).T
 
     def _check(self, m, actuators, count, seed):
         """Against the full model at its reference and at random postures within the joint ranges."""
