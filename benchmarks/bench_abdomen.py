@@ -27,30 +27,42 @@ def ik_step_abdomen_ms() -> dict:
               "myolegs_exact": Model("myolegs", geometry="exact")}
     iks = {name: IK(m, IKConfig(criterion="muscle")) for name, m in models.items()}
     times: dict[str, list] = {name: [] for name in iks}
+    cpu: dict[str, list] = {name: [] for name in iks}
     for k in range(N_STEPS):
         # A slow squat down and up: ≈ 1 mm of pelvis travel per step.
         depth = 0.15 * (1 - np.cos(2 * np.pi * k / N_STEPS)) / 2
         for name, ik in iks.items():
             target = ik.pelvis0 + np.array([0.0, 0.0, -depth])
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             ik.advance(target)  # one step, taken, as the loop does (as ik_step_ms times it)
+            cpu[name].append((time.thread_time() - c0) * 1e3)
             times[name].append((time.perf_counter() - t0) * 1e3)
     base = float(np.median(times["myolegs"]))
     exact = float(np.median(times["myolegs_exact"]))
     abd = float(np.median(times["myolegs_abdomen"]))
+    # The same steps in CPU time of this thread: on a machine shared with other work the wall-clock
+    # ratio swings with the scheduler (0.5–2× between runs on 2 busy cores), the CPU-time one by ~1 %.
+    cpu_med = {n: float(np.median(v)) for n, v in cpu.items()}
     return summarise(times["myolegs_abdomen"], ratio_to_myolegs=abd / base, myolegs_median=base,
                      geometry={n: m.geometry for n, m in models.items()},
                      ratio_to_myolegs_same_geometry=abd / exact if models["myolegs_abdomen"].geometry == "exact"
-                     else abd / base, myolegs_exact_median=exact)
+                     else abd / base, myolegs_exact_median=exact,
+                     cpu_median=cpu_med["myolegs_abdomen"], myolegs_cpu_median=cpu_med["myolegs"],
+                     ratio_to_myolegs_cpu=cpu_med["myolegs_abdomen"] / cpu_med["myolegs"],
+                     exact_muscles=[models["myolegs_abdomen"].muscle_names[i]
+                                    for i in models["myolegs_abdomen"].path_fit.exact_muscles]
+                     if models["myolegs_abdomen"].path_fit is not None else [])
 
 
-def _abdomen_path_errors(count: int = 300):
-    """Default (fitted) geometry of `myolegs_abdomen` against MuJoCo's exact paths at `count`
-    postures drawn uniformly within the joint ranges (independently of the fit's own samples):
-    length errors (mm) of every muscle, moment arm errors (mm) over the coordinates each crosses."""
+def _abdomen_path_errors(count: int = 300, name: str = "myolegs_abdomen"):
+    """Default (fitted) geometry of `name` against MuJoCo's exact paths at `count` postures drawn
+    uniformly within the joint ranges (independently of the fit's own samples): length errors (mm)
+    of every muscle, moment arm errors (mm) over the coordinates each crosses (the fit's own
+    crossing set: stricter than `path_fit_moment_arm_rms_mm`, which also counts every coordinate
+    where MuJoCo's moment arm is merely nonzero)."""
     from muscleik.model import Model
 
-    fitted, exact = Model("myolegs_abdomen"), Model("myolegs_abdomen", geometry="exact")
+    fitted, exact = Model(name), Model(name, geometry="exact")
     fit = fitted.path_fit
     crossed = np.zeros((fitted.n, len(fitted.muscle_names)), bool)
     for i in range(len(fitted.muscle_names)):
@@ -81,11 +93,16 @@ def path_fit_abdomen_length_rms_mm() -> dict:
     """RMS (as `median`) of the abdomen model's default-geometry − exact muscle-tendon lengths (mm),
     all 86 muscles (those on MuJoCo's path count with their zero error), held-out postures."""
     eL, _, context = _abdomen_path_errors()
-    return _accuracy(eL, **context)
+    eL_myo, _, _ = _abdomen_path_errors(name="myolegs")
+    return _accuracy(eL, **context, myolegs_rms_same_measure=float(np.sqrt(np.mean(eL_myo ** 2))),
+                     myolegs_max_same_measure=float(np.abs(eL_myo).max()))
 
 
 def path_fit_abdomen_moment_arm_rms_mm() -> dict:
     """RMS (as `median`) of the abdomen model's default-geometry − exact moment arms (mm), over
     the coordinates each muscle crosses."""
     _, eB, context = _abdomen_path_errors()
-    return _accuracy(eB, exact_muscles=context["exact_muscles"])
+    _, eB_myo, _ = _abdomen_path_errors(name="myolegs")
+    return _accuracy(eB, exact_muscles=context["exact_muscles"],
+                     myolegs_rms_same_measure=float(np.sqrt(np.mean(eB_myo ** 2))),
+                     myolegs_max_same_measure=float(np.abs(eB_myo).max()))
