@@ -343,8 +343,8 @@ def test_the_active_set_kernel_corrects_a_wrong_guess_and_can_refuse_it(model, s
 
 def test_daqp_attempts_are_repeated_uncapped_only_where_the_cap_stopped_them(model, squat, monkeypatch):
     """The cold attempts run capped, and again with daqp's own limit only where the cap stopped
-    them (exit flag −4): an infeasible problem is not solved twice, and a problem the cap cuts
-    short is still solved. Counted in daqp calls, not time."""
+    them (exit flag −4): a problem the cap cuts short is still solved, with the same forces.
+    Counted in daqp calls, not time."""
     import daqp
 
     from muscleik import statics as S
@@ -358,13 +358,7 @@ def test_daqp_attempts_are_repeated_uncapped_only_where_the_cap_stopped_them(mod
         return out
 
     monkeypatch.setattr(S.daqp, "solve", counted)
-    heavy = Model(loads=[Load("chest", 2000)])
-    r = Statics(heavy).solve(heavy.evaluate(squat), warm=False)
-    assert not r.feasible
-    fresh = calls[:-1]  # the last call is the least-squares relaxation
-    assert len(fresh) == 3 and all(capped and flag == -1 for flag, capped in fresh), calls
     # With a cap of one iteration every capped attempt stops at it: the uncapped ones solve it.
-    calls.clear()
     monkeypatch.setattr(S, "WORKSPACE_ITER_LIMIT", 1)
     st = model.evaluate(squat)
     r = Statics(model).solve(st, warm=False)
@@ -372,3 +366,33 @@ def test_daqp_attempts_are_repeated_uncapped_only_where_the_cap_stopped_them(mod
     assert [flag for flag, capped in calls if capped] == [-4, -4, -4] and calls[-1] == (1, False), calls
     monkeypatch.undo()
     np.testing.assert_allclose(r.forces, Statics(model).solve(st, warm=False).forces, atol=1e-6)
+
+
+def test_an_infeasible_verdict_is_checked_not_trusted(model, squat, monkeypatch):
+    """daqp's first "infeasible" ends the attempts only when the least-squares relaxation finds
+    the shortfall: a truly infeasible problem costs no further attempts, and a false verdict on a
+    feasible problem (injected) still gets the problem solved by the rest of the chain."""
+    import daqp
+
+    from muscleik import statics as S
+
+    calls = []
+    real = daqp.solve
+
+    def counted(*a, **k):
+        out = real(*a, **k)
+        calls.append(out[2])
+        return out
+
+    monkeypatch.setattr(S.daqp, "solve", counted)
+    heavy = Model(loads=[Load("chest", 2000)])
+    r = Statics(heavy).solve(heavy.evaluate(squat), warm=False)
+    assert not r.feasible and r.infeasible_dofs
+    assert calls == [1], calls  # the workspace attempt said infeasible; only the relaxation followed
+    st = model.evaluate(squat)
+    ref = Statics(model).solve(st, warm=False)
+    lying = Statics(model)
+    monkeypatch.setattr(lying, "_daqp_warm", lambda *a: (np.zeros(a[1].shape[1]), 0.0, -1, {"lam": None}))
+    r = lying.solve(st, warm=False)
+    assert r.feasible
+    np.testing.assert_allclose(r.forces, ref.forces, atol=1e-6)

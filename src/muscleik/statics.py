@@ -54,7 +54,7 @@ _EQ = 5  # daqp sense: equality
 WORKSPACE_ITER_LIMIT = 1000
 WORKSPACE_MAX_FAILURES = 3
 _ACTIVE, _LOWER = 1, 2
-_DAQP_ITERLIMIT = -4  # daqp's exit flag for a solve stopped at its iteration limit
+_DAQP_INFEASIBLE, _DAQP_ITERLIMIT = -1, -4  # daqp's exit flags: no feasible point, stopped at its iteration limit
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 
@@ -661,7 +661,16 @@ class Statics:
             ok = True
         else:
             x, lam, residual, ok, flag = self._daqp_chain(A, b, C, dvec, lower, upper, h, H, sense, nx, ne,
-                                                          bounds_ok)
+                                                          bounds_ok, stop_at_infeasible=True)
+            if not ok and flag == _DAQP_INFEASIBLE:
+                # daqp's verdict is checked, not trusted: the least-squares relaxation finds the
+                # shortfall of a truly infeasible problem; where it finds none, the whole chain runs.
+                out = self._infeasible(st, mask, A, b, lower, upper, rows, nm, (time.perf_counter() - t0) * 1e3, flag)
+                if out.infeasible_dofs:
+                    self._warm = None
+                    return out
+                x, lam, residual, ok, flag = self._daqp_chain(A, b, C, dvec, lower, upper, h, H, sense, nx, ne,
+                                                              bounds_ok)
         ms = (time.perf_counter() - t0) * 1e3
         if not ok:
             self._warm = None
@@ -712,8 +721,10 @@ class Statics:
                              x=x, multipliers=lam, sense=new_sense, demand=demand, residual_weight=rw,
                              system=(st.q, A, b, C, dvec), kkt=kkt)
 
-    def _daqp_chain(self, A, b, C, dvec, lower, upper, h, H, sense, nx, ne, bounds_ok):
-        """daqp's attempts on a problem the warm active set did not solve: (x, λ, residual, ok, flag)."""
+    def _daqp_chain(self, A, b, C, dvec, lower, upper, h, H, sense, nx, ne, bounds_ok, stop_at_infeasible=False):
+        """daqp's attempts on a problem the warm active set did not solve: (x, λ, residual, ok, flag).
+        `stop_at_infeasible`: return at the first attempt that finds the problem infeasible (for
+        the caller to check that verdict)."""
         if len(dvec):
             AC = np.vstack([A, C])
             bu = np.concatenate([upper, b, dvec])
@@ -764,7 +775,7 @@ class Statics:
                 scale = max(1.0, np.abs(b).max())
                 viol = max(0.0, (lower - x).max(), (x - upper).max(), (C @ x - dvec).max(initial=0.0))
                 ok = residual <= 1e-6 * scale and viol <= 1e-6 * max(1.0, np.abs(upper[np.isfinite(upper)]).max())
-            if ok or not bounds_ok:
+            if ok or not bounds_ok or (stop_at_infeasible and flag == _DAQP_INFEASIBLE):
                 break
         if ok and self._daqp_workspace_failed is not None:
             key_ws = self._daqp_workspace_failed
