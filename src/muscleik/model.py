@@ -636,24 +636,57 @@ class Model:
         B = -dL.T
         ex = self.path_fit.exact_muscles
         if len(ex):
-            length[ex], B[:, ex] = self._exact_paths(self.d, G)
-            self._exact_last = (q.copy(), B[:, ex].copy())  # what length_hessians at q starts from
+            if self.exact_path_route == "chain":
+                c = self._chain
+                J = c.jacobian(self.d.qpos).copy()
+                length[ex], B[:, ex] = c.lengths(), -(J @ G[c.dof_index]).T
+                # what length_hessians at the same q starts from
+                self._exact_last = (q.copy(), self.d.qpos.copy(), G.copy(), J)
+            else:
+                length[ex], B[:, ex] = self._exact_paths(self.d, G)
         return length, B
 
     def _exact_hessian_blocks(self, q: np.ndarray, blocks: np.ndarray) -> None:
         """Write the exact muscles' ∂²L/∂θ² blocks (over the coordinates each crosses, in the
         fit's order) into `blocks` (m, D, D): forward differences of MuJoCo's moment arms, one
-        pass per coordinate they cross (from the moment arms `evaluate` gave at q, when it did)."""
+        pass per coordinate they cross, from the pass `evaluate` made at q when it did."""
         fit = self.path_fit
         ex, ec = fit.exact_muscles, fit.exact_coords
+        masters = set(self._dep_col.tolist())
         if getattr(self, "_fd_data", None) is None:
             self._fd_data = mujoco.MjData(self.m)
             self._fd_cols = sorted({int(c) for c in ec.ravel() if c < self.n})
             pos = {c: j for j, c in enumerate(self._fd_cols)}
             self._fd_index = [np.array([pos[int(c)] for c in row if c < self.n], int) for row in ec]
+            self._fd_plain = not masters.intersection(self._fd_cols)  # no crossed coordinate carries dependents
+            self._fd_qadr = [int(self._jqpos[c - self.n_root]) for c in self._fd_cols]
         d, cols = self._fd_data, self._fd_cols
-        masters = set(self._dep_col.tolist())
         q = self.check_posture(q)
+        h = self.EXACT_HESSIAN_STEP
+        if self.exact_path_route == "chain" and self._fd_plain:
+            # The common case, with fewer array operations: no coordinate crossed carries
+            # dependents, so G stays and each difference moves one qpos entry of the chain.
+            c = self._chain
+            last = getattr(self, "_exact_last", None)
+            if last is not None and np.array_equal(last[0], q):
+                qpos, G, J0 = last[1], last[2], last[3]
+            else:
+                qpos, G = self.full_qpos(q), self.coupling(q)
+                J0 = c.jacobian(qpos).copy()
+            Gc = G[c.dof_index][:, cols]  # (chain dofs, J)
+            D0 = J0 @ Gc  # (k, J): ∂L/∂θ over the crossed coordinates
+            dD = np.empty((len(cols),) + D0.shape)
+            qp = qpos.copy()
+            for j, adr in enumerate(self._fd_qadr):
+                qp[adr] += h
+                dD[j] = c.jacobian(qp) @ Gc
+                qp[adr] = qpos[adr]
+            H = ((dD - D0) / h).transpose(1, 2, 0)  # (k, s, t) = ∂²L/∂θ_s∂θ_t
+            for k, i in enumerate(ex):
+                idx = self._fd_index[k]
+                blk = H[k][np.ix_(idx, idx)]
+                blocks[i, : len(idx), : len(idx)] = 0.5 * (blk + blk.T)
+            return
         qpos, G = self.full_qpos(q), self.coupling(q)
 
         def moment_arms(qp, Gc):  # (n, k) at the full qpos qp
@@ -663,9 +696,7 @@ class Model:
                 mujoco.mj_comPos(self.m, d)
             return self._exact_paths(d, Gc)[1]
 
-        last = getattr(self, "_exact_last", None)
-        B0 = last[1] if last is not None and np.array_equal(last[0], q) else moment_arms(qpos, G)
-        h = self.EXACT_HESSIAN_STEP
+        B0 = moment_arms(qpos, G)
         dB = np.empty((len(cols), self.n, len(ex)))  # dB[j] = ∂B/∂θ_cols[j]
         for j, c in enumerate(cols):
             if c in masters:  # dependents and G move with it

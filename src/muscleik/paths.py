@@ -719,9 +719,10 @@ class ChainPaths:
         self.nv = m.nv
         self._check(m, actuators, check_postures, seed)
 
-    def _pass(self, qpos: np.ndarray) -> np.ndarray:
-        """Kinematics and tendons of the small model at the full model's qpos; returns the
-        tendons' ∂L/∂q (k, its own dofs), gear included (lengths in self._length)."""
+    def jacobian(self, qpos: np.ndarray) -> np.ndarray:
+        """Kinematics and tendons of the small model at the full model's qpos: the muscles' ∂L/∂q
+        (k, over `dof_index`), gear included, in a buffer the next pass overwrites (`lengths()`
+        gives the lengths of the same pass)."""
         mm, d = self.model, self.data
         np.take(qpos, self.qpos_index, out=self._qpos)
         mujoco.mj_kinematics(mm, d)
@@ -732,7 +733,7 @@ class ChainPaths:
 
     def __call__(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lengths (k,) and ∂L/∂q (k, nv of the full model) at the full model's qpos."""
-        Jc = self._pass(qpos)
+        Jc = self.jacobian(qpos)
         J = np.zeros((len(self.gear), self.nv))
         J[:, self.dof_index] = Jc
         return self.gear * self._length, J
@@ -740,8 +741,12 @@ class ChainPaths:
     def moment_arms(self, qpos: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lengths (k,) and moment arms −(∂L/∂q · G)ᵀ (n, k) at the full model's qpos, G = ∂q/∂θ
         of the full model there."""
-        Jc = self._pass(qpos)
+        Jc = self.jacobian(qpos)
         return self.gear * self._length, -(Jc @ G[self.dof_index]).T
+
+    def lengths(self) -> np.ndarray:
+        """(k,) the muscles' lengths at the last pass."""
+        return self.gear * self._length
 
     def _check(self, m, actuators, count, seed):
         """Against the full model at its reference and at random postures within the joint ranges."""
