@@ -551,3 +551,17 @@ def test_rows_constructor_takes_every_field_in_order():
     assert (r.level, r.name, r.unit, r.scale, r.simple) == (Level.FEET, "x", "m", 0.5, True)
     with pytest.raises(dataclasses.FrozenInstanceError):
         r.lo = np.zeros(2)
+
+
+def test_a_level_below_a_shortened_step_is_met_on_the_shortened_rows():
+    # The rows of _two_level_qp plus a lower level a ≥ 0.7. The contact level shortens the
+    # pelvis step to a + b = 0.75 (b ≤ 0.2); on that line a ≥ 0.7 holds hard, so the closed form
+    # is a = 0.7, b = 0.05 exactly. Solved on the unshortened stack, that level was found
+    # infeasible and relaxed instead (a = 0.7 − 7.5e-9, two more QPs).
+    pelvis = Rows(Level.PELVIS, "target", np.array([[1.0, 1.0]]), np.array([1.5]), np.array([1.5]), "m")
+    heel = Rows(Level.CONTACT, "heel", np.array([[0.0, 1.0]]), np.array([-np.inf]), np.array([0.2]), "m")
+    lower = Rows(Level.PASSIVE, "lower", np.array([[1.0, 0.0]]), np.array([0.7]), np.array([np.inf]), "N")
+    bounds = Rows(Level.HARD, "trust", np.eye(2), -np.ones(2), np.ones(2), "rad", simple=True)
+    x, nqp = LexicographicSolver().solve(stack(np.eye(2), np.zeros(2), [bounds, pelvis, heel, lower]))
+    np.testing.assert_allclose(x, [0.7, 0.05], atol=1e-10)
+    assert nqp <= 5

@@ -193,7 +193,7 @@ class LexicographicSolver:
         first_unmet = None
         k = 0
         single = False
-        relaxed_any = False  # while no level was relaxed, the hard rows so far are a prefix of qp's own stack
+        relaxed_any = False  # while no level was relaxed or shortened, the hard rows so far are a prefix of qp's own stack
 
         def hard(first: int, last: int):
             if not relaxed_any:  # the same rows as stacked, in the same order: no restacking
@@ -233,6 +233,7 @@ class LexicographicSolver:
                 # The level above approaches its targets more slowly, and this level is met.
                 fixed[-1:] = [part[0], blocks[k]]
                 x, final = part[1], True
+                relaxed_any = True  # the shortened level is no longer qp's own rows: restack from here
                 first_unmet = qp.levels[k - 1] if first_unmet is None else first_unmet
                 k += 1
                 single = False
