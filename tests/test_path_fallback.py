@@ -226,3 +226,31 @@ def test_a_muscle_on_a_fixed_tendon_gets_no_chain_model():
 </mujoco>""")
     with pytest.raises(paths.PathFitError, match="spatial"):
         paths.ChainPaths(m, [0])
+
+
+def test_exact_muscles_over_the_coupled_knee(tmp_path, monkeypatch):
+    """With a tighter per-muscle rule some MyoLeg muscles go to MuJoCo's path, among them ones
+    crossing the knee, whose dependent coordinates (translations, patella) follow the knee
+    angle: their paths and Hessians must still be MuJoCo's."""
+    monkeypatch.setenv(paths.CACHE_ENV, str(tmp_path / "cache"))
+    monkeypatch.setattr(paths, "MUSCLE_LENGTH_RMS", 0.15e-3)
+    tight, exact = Model(geometry="fitted"), Model(geometry="exact")
+    ex = tight.path_fit.exact_muscles
+    knee = tight.index["knee_angle_r"]
+    over_knee = [i for i in ex if knee in tight.path_fit.coords_of(int(i))]
+    assert over_knee, [tight.muscle_names[i] for i in ex]
+    assert tight.exact_path_route == "chain"
+    q = _random_postures(exact, 1, seed=11, scale=0.5)[0]
+    a, b = tight.evaluate(q), exact.evaluate(q)
+    assert np.abs(a.length[ex] - b.length[ex]).max() <= 1e-12 and np.abs(a.B[:, ex] - b.B[:, ex]).max() <= 1e-12
+    H = tight.length_hessian(q)[over_knee]
+    assert not tight._fd_plain  # the differences went through the dependents' polynomials and G
+    h = 1e-5
+    dB = np.zeros_like(H)
+    for c in range(tight.n_root, tight.n):
+        e = np.zeros(tight.n)
+        e[c] = h
+        p, m = tight.evaluate(tight.integrate(q, e)), tight.evaluate(tight.integrate(q, -e))
+        dB[:, :, c] = -(p.B[:, over_knee] - m.B[:, over_knee]).T / (2 * h)
+    assert np.abs(H - dB).max() <= 1e-4 * np.abs(dB).max()
+    assert np.abs(dB[:, knee, knee]).max() > 0.002  # the knee's curvature is in the check
