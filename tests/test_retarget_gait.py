@@ -576,3 +576,19 @@ def test_a_runners_knee_keeps_the_hip_to_ankle_distance(model):
     np.testing.assert_allclose(p.toes["r"][0], plain.toes["r"][0], atol=1e-9)
     walk = prepare(read_clip(WALK), load_mapping(MAP), model, model.standing_posture(), RetargetOptions(grf=str(WALK_GRF)))
     assert all(walk.knee[s]["source"] == "clusters" and walk.knee[s]["stance_knee_median_deg"] < 30.0 for s in ("r", "l"))
+
+
+def test_knee_table_is_the_models_hip_to_ankle_distance(model):
+    """`leg_knee_table` (forward kinematics only) against the full model evaluation at the same
+    postures, both legs; the distance shortens as the knee flexes."""
+    from muscleik.retarget.legs import leg_knee_table
+
+    q_ref = model.standing_posture()
+    zero = {n: 0.0 for n in model.joint_names}
+    for side in ("r", "l"):
+        th, d = leg_knee_table(model, q_ref, side)
+        for k in range(0, len(th), 40):
+            q = model.posture_from_angles({**zero, f"knee_angle_{side}": float(th[k])}, root=q_ref[: model.nq_root])
+            st = model.evaluate(q, bodies=(f"femur_{side}", f"talus_{side}"))
+            assert abs(np.linalg.norm(st.body_pos[f"femur_{side}"] - st.body_pos[f"talus_{side}"]) - d[k]) < 1e-12
+        assert d[0] > 0.8 and np.all(np.diff(d[th > np.radians(10)]) < 0)

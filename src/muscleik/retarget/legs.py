@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 
 from muscleik.model import SIDES, Model
@@ -179,15 +180,21 @@ def leg_cluster_knee(pts: dict, thigh, shank) -> np.ndarray:
 
 def leg_knee_table(model: Model, q_ref: np.ndarray, side: str) -> tuple[np.ndarray, np.ndarray]:
     """Knee angles (rad, 0–120°) and the model's hip-centre-to-ankle-centre distance at each
-    (m; the knee's coupled translations included, every other joint at zero)."""
+    (m; the knee's coupled translations included, every other joint at zero). Body origins
+    only: MuJoCo's forward kinematics on a private MjData (the full `Model.evaluate`, muscles
+    and Jacobians, cost ≈ 0.5 s for the 962 postures of both legs)."""
     th = np.radians(np.linspace(0.0, 120.0, 481))
-    d = np.empty(len(th))
+    dist = np.empty(len(th))
     zero = {n: 0.0 for n in model.joint_names}
+    m = model.m
+    data = mujoco.MjData(m)
+    femur, talus = m.body(f"femur_{side}").id, m.body(f"talus_{side}").id
     for k, t in enumerate(th):
         q = model.posture_from_angles({**zero, f"knee_angle_{side}": float(t)}, root=q_ref[: model.nq_root])
-        st = model.evaluate(q, bodies=(f"femur_{side}", f"talus_{side}"))
-        d[k] = np.linalg.norm(st.body_pos[f"femur_{side}"] - st.body_pos[f"talus_{side}"])
-    return th, d
+        data.qpos[:] = model.full_qpos(q)
+        mujoco.mj_kinematics(m, data)
+        dist[k] = np.linalg.norm(data.xpos[femur] - data.xpos[talus])
+    return th, dist
 
 
 def leg_knee_targets(model: Model, q_ref: np.ndarray, mapping: Mapping, P: dict, pelvis_pos: np.ndarray,

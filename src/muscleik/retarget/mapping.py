@@ -290,6 +290,10 @@ def available_maps() -> list[str]:
     return sorted(p.stem for p in map_dir().glob("*.yaml"))
 
 
+# libyaml's safe loader where PyYAML was built with it (the same documents, ≈ 2× faster)
+SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def load_mapping(spec: str | Path) -> Mapping:
     """A shipped map by name (``plug_in_gait``, ``bvh_common``) or a YAML path."""
     p = Path(spec)
@@ -300,7 +304,7 @@ def load_mapping(spec: str | Path) -> Mapping:
     if not p.is_file():
         raise MapError(f"{p}: no such map file")
     try:
-        doc = yaml.safe_load(p.read_text())
+        doc = yaml.load(p.read_text(), Loader=SAFE_LOADER)
     except yaml.YAMLError as e:
         raise MapError(f"{p}: not valid YAML: {e}") from None
     return parse_mapping(doc, str(spec) if Path(spec).suffix else f"configs/retarget/{p.name}")
