@@ -5,9 +5,9 @@ Butterworth at about 6 Hz, Winter's choice for walking); the postures are filter
 here, in a chart that is smooth through time (root position, root rotation vector relative to the
 first frame, joint angles), then differentiated with central differences of the full MuJoCo qpos
 (`mj_differentiatePos`, so the root's angular velocity is MuJoCo's body-frame one and the
-coupled joints follow their polynomials). MuJoCo's own inverse dynamics (`mj_inverse`, with
-gravity, constraints, contacts and passive forces off, and the joint armature removed) gives
-M q̈ + c on every DOF; it is reduced to the independent coordinates through the coupling
+coupled joints follow their polynomials). MuJoCo's recursive Newton-Euler (`mj_rne`: rigid
+bodies only, no constraints, contacts, passive forces or armature; gravity taken out by a second
+pass at rest, see `InverseDynamics`) gives M q̈ + c on every DOF; it is reduced to the independent coordinates through the coupling
 Jacobian G (τ_θ = Gᵀ τ_q: the couplings do no virtual work).
 
 The statics then balances B f + J_cᵀ λ + r = demand − τ_gravity (`Statics.solve(demand=...)`):
@@ -131,25 +131,31 @@ def motion(model, qs: np.ndarray, rate: float, cutoff_hz: float | None = CUTOFF_
 
 class InverseDynamics:
     """M q̈ + c(q, q̇) of a model at given full qpos/qvel/qacc, without gravity, constraints,
-    contacts, passive forces or armature (a private copy of the MuJoCo model is changed, never
-    the caller's)."""
+    contacts, passive forces or armature: MuJoCo's recursive Newton-Euler (`mj_rne`, rigid bodies
+    only) on a private MjData, once with the motion and once at rest, whose difference removes
+    gravity. (A private copy of the MuJoCo model with those terms switched off, as `mj_inverse`
+    would need, costs ≈ 15-40 ms per copy: more than the whole walk's 151 frames.) The caller's
+    model is never changed."""
 
     def __init__(self, model):
         self.model = model
-        m = _copy_model(model.m)
-        off = mujoco.mjtDisableBit
-        m.opt.disableflags |= (int(off.mjDSBL_GRAVITY) | int(off.mjDSBL_CONSTRAINT) | int(off.mjDSBL_SPRING)
-                               | int(off.mjDSBL_DAMPER) | int(off.mjDSBL_ACTUATION))
-        m.dof_armature[:] = 0.0
-        self.m = m
-        self.d = mujoco.MjData(m)
+        self.m = model.m
+        self.d = mujoco.MjData(self.m)
+        self._moving = np.zeros(self.m.nv)
+        self._rest = np.zeros(self.m.nv)
 
     def full(self, qpos: np.ndarray, qvel: np.ndarray, qacc: np.ndarray) -> np.ndarray:
         """(nv,) generalised force M q̈ + c on every DOF (N or N·m)."""
-        d = self.d
-        d.qpos[:], d.qvel[:], d.qacc[:] = qpos, qvel, qacc
-        mujoco.mj_inverse(self.m, d)
-        return d.qfrc_inverse.copy()
+        m, d = self.m, self.d
+        d.qpos[:], d.qvel[:], d.qacc[:] = qpos, 0.0, qacc
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 0, self._rest)  # at rest: gravity's generalised force alone
+        d.qvel[:] = qvel
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 1, self._moving)  # M q̈ + c(q, q̇) + gravity's
+        return self._moving - self._rest
 
     def demand(self, mo: Motion) -> np.ndarray:
         """(T, n) M q̈ + c in the model's independent coordinates, one row per frame of `mo`."""
@@ -158,12 +164,6 @@ class InverseDynamics:
             G = self.model.coupling(mo.q[k])
             out[k] = G.T @ self.full(mo.qpos[k], mo.qvel[k], mo.qacc[k])
         return out
-
-
-def _copy_model(m: mujoco.MjModel) -> mujoco.MjModel:
-    import copy
-
-    return copy.deepcopy(m)
 
 
 def demand(model, qs: np.ndarray, rate: float, cutoff_hz: float | None = CUTOFF_HZ) -> tuple[Motion, np.ndarray]:
