@@ -9,7 +9,9 @@ one process, with the default (predictive) drive; the walk entry also times the 
 in the same run as its baseline, and the predictive drive in two processes (`two_processes`:
 each IK pass split at a seam, the later half in a forked process; stated there, never in the
 headline). Imports are done before timing (a one-time cost, ≈ 0.4 s for
-scipy.signal, that a first retarget in a fresh process pays once).
+scipy.signal, that a first retarget in a fresh process pays once). `overall_cpu_fps` and
+`min_norm_cpu_fps` (context): the same frames per CPU second of the process over the same window,
+which other work on a shared machine inflates far less than wall time.
 """
 
 from __future__ import annotations
@@ -127,6 +129,7 @@ def _walk_run(model, walk: Path, grf: Path, criterion: str, drive: str, processe
     s = res.summary()
     rate = 1.0 / np.diff(np.asarray(stamps))
     return {"fps": s["frames_per_s"], "median_fps": float(np.median(rate)), "p1_fps": float(np.percentile(rate, 1)),
+            "cpu_fps": s["frames"] / max(s["timings_s"]["solve_cpu"], 1e-9),
             "wall_s": wall, "dynamics_s": wall - s["solve_s"], "frames_not_ok": s["frames_not_ok"],
             "pelvis_rmse_m": s["pelvis_rmse_m"], "foot_rmse_m": s["foot_rmse_m"],
             "statics_infeasible": s["statics_infeasible"], "residual_force_rms_n": s.get("residual_force_rms_n"),
@@ -152,10 +155,13 @@ def retarget_walk_fps() -> dict:
     two = _walk_run(model, walk, grf, "muscle", "predictive", processes=2)
     two["max_joint_gap_to_one_process_rad"] = float(np.abs(two["q"] - m["q"]).max())
     del two["median_fps"], two["p1_fps"]  # the later half's frames arrive at once: no per-frame rate
+    del two["cpu_fps"]  # this process's CPU only: the child's is in its seams' cpu_s
     for r in (m, n, st, two):
         del r["q"]
     return {"median": m["median_fps"], "p99": m["p1_fps"], "n": 151, "unit": "frames/s", "overall_fps": m["fps"],
             "criterion": "muscle", "min_norm_fps": n["fps"], "min_norm_median_fps": n["median_fps"],
+            # frames per CPU second of the same window (steadier than wall time on a shared machine)
+            "overall_cpu_fps": m["cpu_fps"], "min_norm_cpu_fps": n["cpu_fps"],
             "min_norm_ratio": n["fps"] / max(m["fps"], 1e-9), "muscle": m, "min_norm": n, "target_fps": 200.0,
             "drive": "predictive", "processes": 1, "stepwise": st,
             "speedup_vs_stepwise": m["fps"] / max(st["fps"], 1e-9),

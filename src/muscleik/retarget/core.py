@@ -174,7 +174,7 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
     prep = prepare(clip, mapping, model, q_ref, opts)
     goals = prep.goals(opts.soft)
     bar = Progress(len(goals), clip.name, progress)
-    t0 = clock()
+    t0, cpu0 = clock(), time.process_time()
     timings["prepare"] = t0 - t
     demand_pass = opts.dynamics and opts.criterion == "muscle" and _goal_takes_demand() and len(goals) >= 3
     if demand_pass:
@@ -203,6 +203,8 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
     seams["final_pass"] = log.get("seam")
     timings["final_pass"] = clock() - t
     solve_s = clock() - t0
+    # this process's CPU seconds of the same window (a second process's are in `seams`)
+    timings["solve_cpu"] = time.process_time() - cpu0
     t = clock()
 
     T = len(states)
