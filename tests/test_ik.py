@@ -349,6 +349,34 @@ def test_short_squat_cycle_comes_back_to_standing(model):
     assert c["end_joint_max_diff_rad"] <= np.radians(2.0)
 
 
+def test_squat_cycle_seeds_counts_the_starts_that_end_on_tiptoe(model, monkeypatch, tmp_path, capsys):
+    import json
+
+    from muscleik.cli import main
+
+    # The perturbation moves the start posture (a 1 cm cycle, 2 frames): the end differs.
+    a, b = (ex.run_squat_cycle(1, depth=0.01, step=0.01, model=model, seed=s, perturb=1e-3)["cycles"][0]
+            for s in (0, 1))
+    assert abs(a["end_joint_max_diff_rad"] - b["end_joint_max_diff_rad"]) > 1e-5
+    heel = {1: 0.0, 2: 0.074, 3: 0.0015, 4: 0.0021}
+    seen = []
+
+    def fake(cycles, *, seed, perturb, **kw):
+        seen.append((seed, perturb, kw["step"]))
+        return {"cycles": [{"end_heel_height_m": heel[seed], "end_pelvis_error_m": 0.0, "end_joint_max_diff_rad": 0.0,
+                            "end_outcome": "ok" if seed != 3 else "not met"}]}
+
+    monkeypatch.setattr(ex, "run_squat_cycle", fake)
+    assert main(["experiment", "squat-cycle", "--seeds", "4", "--perturb", "3e-7", "--step", "0.02", "--depth", "0.2",
+                 "--out", str(tmp_path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert seen == [(s, 3e-7, 0.02) for s in (1, 2, 3, 4)]
+    assert (out["tiptoe"], out["tiptoe_seeds"], out["unmet_seeds"]) == (2, [2, 4], [3])
+    assert out["end_heel_height_max_on_floor_m"] == 0.0015
+    with pytest.raises(ValueError, match="perturb"):
+        ex.run_squat_cycle_seeds(2, perturb=0.0, model=model)
+
+
 def test_posture_term_leaves_the_muscle_criterion_its_own_posture(model):
     # Pelvis 10 cm forward: the muscle criterion leans about the ankles with the heels down (the
     # ankle strategy), min_norm lifts them. A posture term that outweighs Σ(Δf)² makes the two
@@ -452,12 +480,25 @@ def test_other_levels_keep_the_strict_order_below_a_target():
     np.testing.assert_allclose(x, [1.0, 0.5], atol=1e-6)
 
 
-@pytest.mark.parametrize("step, seed", [(0.01, 3), (0.01, 5), (0.02, 0)])
-def test_squat_cycle_comes_back_to_standing_whatever_the_rounding(model, step, seed):
+@pytest.mark.parametrize("corrections", [0, 4])
+@pytest.mark.parametrize("step, seed", [(0.01, 3), (0.01, 5), (0.02, 0), (0.02, 3), (0.02, 34)])
+def test_squat_cycle_comes_back_to_standing_whatever_the_rounding(model, step, seed, corrections, monkeypatch):
     # The return to standing used to be bistable: the start posture moved by 2e-7 rad (seed 3, 5)
     # or 2 cm frames ended the cycle on tiptoe (heels 75 mm up, pelvis 1.4–2 mm short). Cause: a
     # loaded heel crept up by the steps' curvature until it left the contact band, and a pelvis
     # step at the trust region lifted the heels; the toes' polygon then tipped the body forward.
+    # Then 1–2 of 44 perturbed 2 cm cycles still did (seed 34 with daqp's statics; seed 3 and the
+    # unperturbed start with the corrected active set, `corrections`, whose optimum differs from
+    # daqp's by ≈ 1e-10): some starts reach a posture 2 cm below standing from which the
+    # ground-push rows (first order: a toe tip's ≈ 1 N weight predicted to fall by 250 N) forbid
+    # every pelvis step that keeps the loaded heels down; the pelvis then lifted them 7 mm in one
+    # step, the statics on the toes alone had no solution and the body tipped onto the toes.
+    import muscleik.statics as statics_module
+
+    if corrections and not hasattr(statics_module, "ACTIVE_SET_CORRECTIONS"):
+        pytest.skip("this statics has no active-set corrections")
+    if hasattr(statics_module, "ACTIVE_SET_CORRECTIONS"):
+        monkeypatch.setattr(statics_module, "ACTIVE_SET_CORRECTIONS", corrections)
     ik = IK(model, IKConfig())
     p0 = ik.pelvis0.copy()
     ik.solve(p0)

@@ -371,11 +371,13 @@ def update_experiments_doc(doc: Path, table: str, note: str = "", model: str | N
 
 # ---------------------------------------------------------------------- down and back up
 def run_squat_cycle(cycles: int = 3, *, depth: float = 0.28, step: float = 0.01, config: IKConfig = IKConfig(),
-                    model: Model | str | None = None, progress=None) -> dict:
+                    model: Model | str | None = None, progress=None, seed: int = 0, perturb: float = 0.0) -> dict:
     """Down `depth` and back up to the start pelvis target, `cycles` times, `IK.solve` per frame.
 
     Per cycle: the higher heel at the bottom frame and at the end of the way up, the pelvis
     error at the end, and the largest joint difference from the start posture (rad).
+    `seed` > 0 with `perturb` > 0: the start posture's joints are moved by N(0, perturb²) rad
+    (numpy's default generator with that seed) before the first frame.
     """
     if not (isinstance(cycles, int) and cycles >= 1):
         raise ValueError(f"cycles must be a whole number ≥ 1, got {cycles!r}")
@@ -392,6 +394,10 @@ def run_squat_cycle(cycles: int = 3, *, depth: float = 0.28, step: float = 0.01,
     t0 = time.perf_counter()
     steps = list(ik.solve(p0).step_ms)  # frame 0 of the squat experiment: the start target
     q_start = ik.q.copy()
+    if seed and perturb > 0:
+        q = q_start.copy()
+        q[model.nq_root:] += np.random.default_rng(seed).normal(0.0, perturb, q.size - model.nq_root)
+        ik.q = q
     for c in range(cycles):
         bottom = None
         for j, k in enumerate(path):
@@ -413,5 +419,39 @@ def run_squat_cycle(cycles: int = 3, *, depth: float = 0.28, step: float = 0.01,
                     "end_outcome": r.outcome.value})
     return {"experiment": "squat-cycle", "model": model.source, "criterion": config.criterion, "depth_m": n * step,
             "step_m": step, "posture_weight": config.posture_weight, "effort_weight": config.effort_weight,
+            "seed": seed, "perturb_rad": perturb if seed else 0.0,
             "cycles": out, "ik_step_ms_median": float(np.median(steps)) if steps else 0.0,
             "seconds": time.perf_counter() - t0}
+
+
+TIPTOE_HEEL_M = 0.002  # a cycle whose higher heel ends above this has not come back to standing
+
+
+def run_squat_cycle_seeds(seeds: int, *, perturb: float = 2e-7, depth: float = 0.28, step: float = 0.01,
+                          config: IKConfig = IKConfig(), model: Model | str | None = None, progress=None) -> dict:
+    """One squat cycle from each of `seeds` perturbed starts (seeds 1…N, joints moved by
+    N(0, perturb²) rad): how many end on tiptoe (higher heel above `TIPTOE_HEEL_M`) or short of
+    the pelvis target (outcome not met). The return to standing should not depend on rounding."""
+    if not (isinstance(seeds, int) and seeds >= 1):
+        raise ValueError(f"seeds must be a whole number ≥ 1, got {seeds!r}")
+    if not perturb > 0:
+        raise ValueError(f"perturb must be > 0 rad, got {perturb!r}")
+    if model is None or isinstance(model, (str, Path)):
+        model = Model(model, joint_limits=config.joint_limits)
+    t0 = time.perf_counter()
+    runs = []
+    for s in range(1, seeds + 1):
+        c = run_squat_cycle(1, depth=depth, step=step, config=config, model=model, seed=s, perturb=perturb)["cycles"][0]
+        runs.append({"seed": s, "end_heel_height_m": c["end_heel_height_m"], "end_pelvis_error_m": c["end_pelvis_error_m"],
+                     "end_joint_max_diff_rad": c["end_joint_max_diff_rad"], "end_outcome": c["end_outcome"]})
+        if progress:
+            progress(s, seeds)
+    tiptoe = [r["seed"] for r in runs if r["end_heel_height_m"] > TIPTOE_HEEL_M]
+    unmet = [r["seed"] for r in runs if r["end_outcome"] != "ok"]
+    return {"experiment": "squat-cycle-seeds", "model": model.source, "criterion": config.criterion,
+            "depth_m": int(round(depth / step)) * step, "step_m": step, "perturb_rad": perturb, "seeds": seeds,
+            "tiptoe_heel_m": TIPTOE_HEEL_M, "tiptoe": len(tiptoe), "tiptoe_seeds": tiptoe,
+            "unmet": len(unmet), "unmet_seeds": unmet,
+            "end_heel_height_max_on_floor_m": max((r["end_heel_height_m"] for r in runs
+                                                   if r["seed"] not in tiptoe), default=None),
+            "runs": runs, "seconds": time.perf_counter() - t0}

@@ -17,6 +17,11 @@ def register(sub) -> None:
                         "and whether the paper's two results hold; squat-cycle: down the depth and back up "
                         "--cycles times, and how the body ends up against its start posture")
     p.add_argument("--cycles", type=positive_int, default=3, help="squat-cycle: how many times down and back up")
+    p.add_argument("--seeds", type=positive_int, default=None, metavar="N",
+                   help="squat-cycle: one cycle from each of N starts whose joints are moved by --perturb "
+                        "(seeds 1…N), and how many end on tiptoe")
+    p.add_argument("--perturb", type=positive_float, default=2e-7, metavar="RAD",
+                   help="squat-cycle --seeds: standard deviation of the start joints' perturbation, rad")
     p.add_argument("--ik", type=Path, default=None, metavar="MOT",
                    help="walk-residuals: an OpenSim IK result (.mot); the pelvis residual of that walk on --model")
     p.add_argument("--grf", type=Path, default=None, metavar="MOT", help="walk-residuals: its external-loads file (.mot)")
@@ -134,8 +139,11 @@ def _cycle(args) -> int:
     from muscleik import experiments as ex
     from muscleik.model import ModelError
 
+    depth = args.depth if args.depth is not None else 0.28
+    if args.seeds is not None:
+        return _cycle_seeds(args, depth)
     try:
-        out = ex.run_squat_cycle(args.cycles, depth=args.depth if args.depth is not None else 0.28, step=args.step,
+        out = ex.run_squat_cycle(args.cycles, depth=depth, step=args.step,
                                  config=_config(args), model=args.model, progress=_progress("squat-cycle"))
     except (ModelError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -150,6 +158,28 @@ def _cycle(args) -> int:
             print(f"  cycle {k}: heels {1000 * c['bottom_heel_rise_m']:.1f} mm at the bottom, "
                   f"{1000 * c['end_heel_height_m']:.1f} mm at the end; pelvis {1000 * c['end_pelvis_error_m']:.1f} mm "
                   f"off; joints within {c['end_joint_max_diff_rad'] * 57.29578:.1f} deg of the start")
+    return 0
+
+
+def _cycle_seeds(args, depth: float) -> int:
+    from muscleik import experiments as ex
+    from muscleik.model import ModelError
+
+    try:
+        out = ex.run_squat_cycle_seeds(args.seeds, perturb=args.perturb, depth=depth, step=args.step,
+                                       config=_config(args), model=args.model, progress=_progress("squat-cycle seeds"))
+    except (ModelError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / f"squat_cycle_seeds_{args.criterion}.json").write_text(dumps(out))
+    if args.json:
+        print(dumps(out))
+    else:
+        print(f"squat-cycle from {out['seeds']} starts moved by N(0, {out['perturb_rad']:g}) rad (depth "
+              f"{100 * out['depth_m']:.0f} cm, {100 * out['step_m']:.0f} cm frames, {out['seconds']:.0f} s): "
+              f"{out['tiptoe']} end on tiptoe{' (seeds ' + ', '.join(map(str, out['tiptoe_seeds'])) + ')' if out['tiptoe'] else ''}, "
+              f"{out['unmet']} short of a target")
     return 0
 
 

@@ -50,6 +50,7 @@ class Level(IntEnum):
 HARD_TOL = 1e-3  # m: on the nonlinear model, toes off their pose or a point below the floor beyond this is shortened
 FLOOR_SLACK = 1e-7  # m: floor rows of the toes points also sit in the toes equalities; rounding must not make them clash
 LOADED_FORCE = 1.0  # N: a heel point carrying more than this normal force may not leave the floor within a step
+CONTACT_MET = 1e-6  # m: a step whose contact-complementarity rows are violated by more than this lifts a loaded heel
 ZERO_WEIGHT = 1e-9  # N: a contact pyramid weight at or below this sits on its bound (β = 0)
 ORDER_TOL = 1e-7  # solver units (m, rad, fraction of max force or body weight) per row: how far a lower level may degrade a higher one
 MET_TOL = {"m": 1e-3, "rad": 5e-3, "N": 1.0}  # a level whose residual is within this is met

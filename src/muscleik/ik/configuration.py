@@ -34,10 +34,11 @@ class Configuration:
     def q(self) -> np.ndarray:
         return self._q
 
-    def update(self, q: np.ndarray, state: State | None = None) -> None:
+    def update(self, q: np.ndarray, state: State | None = None, statics: StaticsResult | None = None) -> None:
         """Move to posture `q`. `state`, when given, must be `model.evaluate(q, bodies)` (e.g. from
         the step's own check; without force bounds it is evaluated again with them when the
-        statics is asked for); otherwise it is evaluated when first asked for."""
+        statics is asked for); otherwise it is evaluated when first asked for. `statics`, when
+        given (with `state`), must be the statics solved on that state with `statics_options`."""
         q = np.array(q, dtype=float)
         if q.shape != (self.model.nq_root + self.model.n - self.model.n_root,) or not np.isfinite(q).all():
             raise ValueError(f"posture must be a finite vector of {self.model.nq_root + self.model.n - self.model.n_root} "
@@ -45,7 +46,7 @@ class Configuration:
         q.setflags(write=False)
         self._q = q
         self._state = state if state is not None and all(b in state.body_pos for b in self.bodies) else None
-        self._statics: StaticsResult | None = None
+        self._statics: StaticsResult | None = statics if self._state is not None else None
 
     def need_bodies(self, bodies) -> None:
         """Make the state carry `bodies` too (extra segment targets of a goal)."""

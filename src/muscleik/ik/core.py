@@ -5,14 +5,14 @@ from __future__ import annotations
 import functools
 import inspect
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Iterable
 
 import numpy as np
 
-from muscleik.ik.config import (CONVERGED_STEP, HALVINGS, HARD_TOL, HEEL_DOWN_TRIGGER, MET_TOL, STALLED_STEP, IKConfig,
-                                Level)
+from muscleik.ik.config import (CONTACT_MET, CONVERGED_STEP, HALVINGS, HARD_TOL, HEEL_DOWN_TRIGGER, MET_TOL, ORDER_TOL,
+                                STALLED_STEP, IKConfig, Level)
 from muscleik.ik.configuration import Configuration, StepContext
 from muscleik.ik.criteria import Criterion
 from muscleik.ik.limits import (Floor, GroundPushes, JointLimitsAndTrustRegion, LoadedHeelsStay, MuscleCapacity,
@@ -231,20 +231,50 @@ class IK:
             self.configuration.need_bodies(tuple(goal.segments))
         ctx = self.context(goal, sensitivity)
         tasks = self.tasks_for(goal) + list(extra)
-        sr = solve_step(ctx, tasks + self.limits(ctx.dfdq is not None), self.criterion, self.solver)
-        q, sr.state = self._checked(ctx, sr, tasks)
+        objects = tasks + self.limits(ctx.dfdq is not None)
+        sr = solve_step(ctx, objects, self.criterion, self.solver)
+        alt = self._heels_before_ground_rows(ctx, objects, sr)
+        if alt is not None:
+            q, alt.state, alt.statics = self._checked(ctx, alt, tasks, with_statics=True)
+            if alt.statics is not None and alt.statics.feasible:
+                return q, alt, ctx
+        q, sr.state, sr.statics = self._checked(ctx, sr, tasks)
         return q, sr, ctx
 
+    def _heels_before_ground_rows(self, ctx: StepContext, objects: list, sr: StepResult) -> StepResult | None:
+        """The step again with the ground-push rows below contact complementarity, when the step
+        lifts a loaded heel (complementarity not met) and those rows had any; None otherwise, or
+        when that does not keep the heels down with the pelvis as far along.
+
+        Those rows are a first-order prediction on the statics' active set, like the passive
+        floor's: a pyramid weight of a nearly unloaded point (the toe tips carry ≈ 1 N standing)
+        can be predicted to fall by hundreds of newtons in one step where the real statics just
+        unloads that point. At the last frame of a squat's way up they forbade every pelvis step
+        that kept the loaded heels down (without them the full step is met and its statics has a
+        solution), so the pelvis lifted the heels and the body ended on tiptoe. The step found
+        here is taken only if the statics at its posture has a solution (`_checked`)."""
+        if sr.residual(Level.CONTACT) <= CONTACT_MET or not any(isinstance(o, GroundPushes) for o in objects):
+            return None
+        lowered = [replace(o, level=Level.PASSIVE) if isinstance(o, GroundPushes) else o for o in objects]
+        alt = solve_step(ctx, lowered, self.criterion, self.solver)
+        if (alt.status is StepStatus.SOLVER_FAILED or alt.residual(Level.CONTACT) > CONTACT_MET
+                or alt.residual(Level.PELVIS) > sr.residual(Level.PELVIS) + ORDER_TOL):
+            return None
+        return alt
+
     def advance(self, target, sensitivity=None, extra: tuple = ()) -> StepResult:
-        """`step` and take it (the checked state is reused for the next step)."""
+        """`step` and take it (the checked state, and the statics there when the check solved
+        it, are reused for the next step)."""
         q, sr, _ = self.step(target, sensitivity, extra)
-        self.configuration.update(q, sr.state)
+        self.configuration.update(q, sr.state, sr.statics)
         return sr
 
-    def _checked(self, ctx: StepContext, sr: StepResult, tasks) -> tuple[np.ndarray, State]:
+    def _checked(self, ctx: StepContext, sr: StepResult, tasks,
+                 with_statics: bool = False) -> tuple[np.ndarray, State, StaticsResult | None]:
         """q ⊕ Δθ, halved (up to `HALVINGS` times) until the hard levels hold on the nonlinear
         model: the toes stay within `HARD_TOL` of their targets and no point goes below the floor
-        (or no worse than at the start of the step). The QP meets them to first order only."""
+        (or no worse than at the start of the step). The QP meets them to first order only.
+        `with_statics`: the statics is solved at the posture taken too (returned, else None)."""
         feet = [t for t in tasks if t.level == Level.FEET and t.unit == "m"]
         floor = self._floor_all
 
@@ -263,10 +293,12 @@ class IK:
             if after <= max(before or 0.0, HARD_TOL):
                 if k:
                     sr.status, sr.halvings, sr.dtheta = StepStatus.SHORTENED, k, d
-                return q, st
+                res = (self.statics.solve(st, self.statics.contact_mask(st, self.config.contact_tol),
+                                          **conf.statics_options) if with_statics else None)
+                return q, st, res
             d = 0.5 * d
         sr.status, sr.halvings, sr.dtheta = StepStatus.REFUSED, HALVINGS, np.zeros_like(sr.dtheta)
-        return conf.q.copy(), conf.state
+        return conf.q.copy(), conf.state, None
 
     # ------------------------------------------------------------------ solving for a target
     def residuals(self, goal: Goal) -> dict:

@@ -28,6 +28,7 @@ from muscleik.ik.config import ORDER_TOL, Level
 from muscleik.ik.configuration import StepContext
 from muscleik.ik.rows import Rows
 from muscleik.model import State
+from muscleik.statics import StaticsResult
 
 _EQ = 5  # daqp sense: equality
 _SOLVED = (1, 2)  # daqp exit flags: optimal, optimal with soft constraints relaxed
@@ -63,6 +64,7 @@ class StepResult:
     halvings: int = 0
     levels: tuple[Level, ...] = ()  # the levels that had rows
     state: State | None = None  # the model state at the checked new posture (set by `IK.step`)
+    statics: StaticsResult | None = None  # the statics there, when the check solved it (set by `IK.step`)
     qps: int = 0  # QPs solved
 
     @property
