@@ -606,3 +606,23 @@ def test_a_level_below_a_shortened_step_is_met_on_the_shortened_rows():
     x, nqp = LexicographicSolver().solve(stack(np.eye(2), np.zeros(2), [bounds, pelvis, heel, lower]))
     np.testing.assert_allclose(x, [0.7, 0.05], atol=1e-10)
     assert nqp <= 5
+
+
+def test_solve_without_statics_gives_the_same_posture_and_leaves_the_end_statics_unsolved(model):
+    # The muscle criterion's steps solve the statics they need; `solve_statics=False` only drops
+    # the statics at the returned posture (and the force levels' residuals there).
+    target = None
+    out = {}
+    for flag in (True, False):
+        ik = IK(model, IKConfig(solve_statics=flag))
+        target = ik.pelvis0 + np.array([0.0, 0.0, -0.03]) if target is None else target
+        calls = []
+        solve = ik.statics.solve
+        ik.statics.solve = lambda *a, **k: calls.append(1) or solve(*a, **k)
+        out[flag] = (ik.solve(target), len(calls))
+    (with_statics, n_with), (without, n_without) = out[True], out[False]
+    np.testing.assert_array_equal(without.q, with_statics.q)
+    assert with_statics.statics is not None and with_statics.statics.feasible and without.statics is None
+    assert n_without == n_with - 1 == with_statics.iterations  # one statics per step, none at the end
+    assert "muscle capacity" in with_statics.residuals and "muscle capacity" not in without.residuals
+    assert without.outcome is with_statics.outcome is Outcome.MET

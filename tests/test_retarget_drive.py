@@ -191,8 +191,8 @@ def test_processes_option_is_checked():
 
 
 def test_a_postures_only_pass_skips_the_statics_and_moves_the_same(model, excerpt):
-    """`make_ik(statics=False)` (the demand pass): solves report no statics where the criterion
-    does not use it, and take the same steps; the muscle criterion keeps its statics."""
+    """`make_ik(statics=False)` (the demand pass): solves report no statics at their postures and
+    take the same steps, for the muscle criterion too (its steps solve their own)."""
     from muscleik.retarget import load_mapping, prepare
 
     p = prepare(excerpt, load_mapping("opensim_gait2392"), model)
@@ -204,5 +204,8 @@ def test_a_postures_only_pass_skips_the_statics_and_moves_the_same(model, excerp
     assert all(s.statics is not None for s in full) and all(s.statics is None for s in light)
     np.testing.assert_array_equal(np.array([s.q for s in full]), np.array([s.q for s in light]))
     assert [s.iterations for s in full] == [s.iterations for s in light]
-    muscle = track_goals(model, make_ik(model, "muscle", q_ref, True, statics=False), q_ref, goals[:2], opts)
-    assert all(s.statics is not None for s in muscle)
+    # The muscle criterion's steps solve the statics they need; without it, none at the solves' ends.
+    muscle = track_goals(model, make_ik(model, "muscle", q_ref, True), q_ref, goals[:2], opts)
+    muscle_light = track_goals(model, make_ik(model, "muscle", q_ref, True, statics=False), q_ref, goals[:2], opts)
+    assert all(s.statics is not None for s in muscle) and all(s.statics is None for s in muscle_light)
+    np.testing.assert_array_equal(np.array([s.q for s in muscle]), np.array([s.q for s in muscle_light]))

@@ -94,8 +94,9 @@ class IKConfig:
     posture_weight: float = 0.02
     effort_weight: float = 0.0  # relative: step along −∇E/E (the envelope-theorem effort gradient)
     heel_down_candidate: bool = False  # `IK.solve` stuck with a heel up tries the heels down, kept if E is lower
-    # `IK.solve`'s state carries the statics at its posture; False: None for a criterion whose steps do
-    # not use it (not "muscle"), e.g. a pass that only gives postures (saves a model evaluation and a QP)
+    # `IK.solve`'s state carries the statics at its posture; False: None, and the force levels are not
+    # judged there (their residuals left out), e.g. a pass that only gives postures (saves a model
+    # evaluation and a QP; the muscle criterion's steps still solve the statics they need)
     solve_statics: bool = True
 
     def __post_init__(self):

@@ -301,13 +301,15 @@ class IK:
         return conf.q.copy(), conf.state, None
 
     # ------------------------------------------------------------------ solving for a target
-    def residuals(self, goal: Goal) -> dict:
-        """Per task and limit: (level, residual in its unit, unit) at the current posture."""
+    def residuals(self, goal: Goal, statics: bool = True) -> dict:
+        """Per task and limit: (level, residual in its unit, unit) at the current posture.
+        `statics` False: without the limits that need the statics there (the force levels of the
+        muscle criterion), which is then not solved."""
         conf = self.configuration
         conf.set_statics_options(self.statics_options(goal))
-        feasible = self.config.criterion != "muscle" or conf.statics_result().feasible
+        feasible = self.config.criterion != "muscle" or not statics or conf.statics_result().feasible
         out = {}
-        for o in self.tasks_for(goal) + self.limits(True):
+        for o in self.tasks_for(goal) + self.limits(statics):
             out[o.name] = (o.level, o.residual_at(conf), o.unit)
         if not feasible:
             out.setdefault("muscle capacity", (Level.FORCES, MuscleCapacity().residual_at(conf), "N"))
@@ -338,8 +340,10 @@ class IK:
         if self.config.heel_down_candidate and pelvis.error(conf.state) > max(tol, HEEL_DOWN_TRIGGER):
             it, times = self._heels_down_candidate(goal, pelvis, max_iter, tol, it, times)
         st = conf.state
-        res = conf.statics_result() if self.config.solve_statics or self.config.criterion == "muscle" else None
-        resid = self.residuals(goal)
+        # Without `solve_statics` the statics at the returned posture is not solved (for the muscle
+        # criterion too: its steps solve their own), and the force levels are not judged there.
+        res = conf.statics_result() if self.config.solve_statics else None
+        resid = self.residuals(goal, statics=self.config.solve_statics)
         outcome = Outcome.MET if all(v <= MET_TOL[u] or lv > Level.PELVIS for lv, v, u in resid.values()) else Outcome.UNMET
         if pelvis.error(st) > max(tol, 1e-3):
             outcome = Outcome.UNMET
