@@ -208,6 +208,19 @@ def test_the_chain_model_gives_the_full_models_paths(abdomen):
     assert chain.model.nbody < abdomen.m.nbody / 5 and chain.model.ntendon == len(ex)
 
 
+def test_a_copied_model_keeps_mujocos_path_for_its_exact_muscles(abdomen, abdomen_exact):
+    import copy
+
+    q = _random_postures(abdomen, 1, seed=9)[0]
+    abdomen.evaluate(q)  # the chain model exists and has run
+    twin = copy.deepcopy(abdomen)
+    ex = abdomen.path_fit.exact_muscles
+    for q in _random_postures(abdomen, 3, seed=10):
+        a, b = twin.evaluate(q), abdomen_exact.evaluate(q)
+        assert np.abs(a.length[ex] - b.length[ex]).max() <= 1e-12
+        assert np.abs(a.B[:, ex] - b.B[:, ex]).max() <= 1e-12
+
+
 def test_a_chain_model_that_differs_from_the_full_model_is_refused(abdomen):
     chain = paths.ChainPaths(abdomen.m, abdomen.muscle_ids[abdomen.path_fit.exact_muscles])
     chain.model.site_pos[0] += 0.002  # an attachment 2 mm off

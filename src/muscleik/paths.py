@@ -711,7 +711,6 @@ class ChainPaths:
         cols = np.concatenate([mm.ten_J_colind[a: a + k] for a, k in zip(mm.ten_J_rowadr, mm.ten_J_rownnz)])
         self._flat = rows * mm.nv + cols
         self._src = np.concatenate([np.arange(a, a + k) for a, k in zip(mm.ten_J_rowadr, mm.ten_J_rownnz)])
-        self._qpos, self._length, self._ten_J = d.qpos, d.ten_length, d.ten_J  # views of the data
         self.qpos_index = np.array(qadr, int)
         self.dof_index = np.array(dadr, int)
         self.gear = m.actuator_gear[actuators, 0].copy()
@@ -724,11 +723,13 @@ class ChainPaths:
         (k, over `dof_index`), gear included, in a buffer the next pass overwrites (`lengths()`
         gives the lengths of the same pass)."""
         mm, d = self.model, self.data
-        np.take(qpos, self.qpos_index, out=self._qpos)
+        # (the data's arrays are looked up at each pass, never kept: in a copy of this object a
+        # kept view would be a detached array, and the pass would run at a stale posture)
+        np.take(qpos, self.qpos_index, out=d.qpos)
         mujoco.mj_kinematics(mm, d)
         mujoco.mj_comPos(mm, d)  # the tendon Jacobians use the dofs' motion axes
         mujoco.mj_tendon(mm, d)
-        self._tenJ.ravel()[self._flat] = self._ten_J[self._src]  # the model's fixed sparsity pattern
+        self._tenJ.ravel()[self._flat] = d.ten_J[self._src]  # the model's fixed sparsity pattern
         return self._tenJ if self._unit_gear else self.gear[:, None] * self._tenJ
 
     def __call__(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -736,17 +737,17 @@ class ChainPaths:
         Jc = self.jacobian(qpos)
         J = np.zeros((len(self.gear), self.nv))
         J[:, self.dof_index] = Jc
-        return self.gear * self._length, J
+        return self.gear * self.data.ten_length, J
 
     def moment_arms(self, qpos: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lengths (k,) and moment arms −(∂L/∂q · G)ᵀ (n, k) at the full model's qpos, G = ∂q/∂θ
         of the full model there."""
         Jc = self.jacobian(qpos)
-        return self.gear * self._length, -(Jc @ G[self.dof_index]).T
+        return self.gear * self.data.ten_length, -(Jc @ G[self.dof_index]).T
 
     def lengths(self) -> np.ndarray:
         """(k,) the muscles' lengths at the last pass."""
-        return self.gear * self._length
+        return self.gear * self.data.ten_length
 
     def _check(self, m, actuators, count, seed):
         """Against the full model at its reference and at random postures within the joint ranges."""
