@@ -9,7 +9,9 @@ one process, with the default (predictive) drive; the walk entry also times the 
 in the same run as its baseline, and the predictive drive in two processes (`two_processes`:
 each IK pass split at a seam, the later half in a forked process; stated there, never in the
 headline). Imports are done before timing (a one-time cost, ≈ 0.4 s for
-scipy.signal, that a first retarget in a fresh process pays once). `overall_cpu_fps` and
+scipy.signal, that a first retarget in a fresh process pays once), and so is a warm-up retarget
+of the walk's first frames (`_warm_up`, its seconds in `warm_up_s`): the compiled kernels' first
+calls cost ≈ 0.1 s even with numba's cache, and fell on whichever key ran first. `overall_cpu_fps` and
 `min_norm_cpu_fps` (context): the same frames per CPU second of the process over the same window,
 which other work on a shared machine inflates far less than wall time.
 """
@@ -48,6 +50,29 @@ def _warm_imports() -> None:
     import muscleik.dynamics  # noqa: F401
 
 
+WARM_FRAMES = 12
+
+
+def _warm_up(model, path: Path, grf: Path | None = None) -> float:
+    """Retarget the clip's first WARM_FRAMES frames once, untimed by the keys: the compiled
+    kernels' first calls (loading numba's cached machine code, or compiling it in a fresh
+    checkout), lazy imports and the solvers' first workspaces are a once-per-process cost that
+    would otherwise fall on whichever retarget runs first. Returns its wall seconds (reported as
+    `warm_up_s`)."""
+    from dataclasses import replace
+
+    from muscleik.retarget.core import RetargetOptions, retarget
+    from muscleik.retarget.readers import read_clip
+
+    clip = read_clip(path)
+    cut = lambda d: {k: v[:WARM_FRAMES] for k, v in d.items()}  # noqa: E731
+    clip = replace(clip, points=cut(clip.points), filled=cut(clip.filled), held=cut(clip.held))
+    t0 = time.perf_counter()
+    retarget(clip, model, RetargetOptions(criterion="muscle", grf=None if grf is None else str(grf), plot=False,
+                                          video=False))
+    return time.perf_counter() - t0
+
+
 def _run(model, path: Path, criterion: str) -> tuple[float, np.ndarray, dict]:
     from muscleik.retarget.core import Progress, RetargetOptions, retarget
 
@@ -79,6 +104,7 @@ def retarget_fps() -> dict:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "squat.trc"
         _clip(model, path)
+        warm = _warm_up(model, path)
         _, dt_m, sm = _run(model, path, "muscle")
         _, dt_n, sn = _run(model, path, "min_norm")
     rate = 1.0 / dt_m[dt_m > 0]
@@ -91,7 +117,7 @@ def retarget_fps() -> dict:
         "target_fps": 500.0, "frames_not_ok": sm["frames_not_ok"], "criterion": "muscle",
         "clip": f"generated squat, {N_FRAMES} frames at {RATE_HZ:g} Hz, plug_in_gait markers",
         "drive": "predictive", "processes": 1, "ik_steps": sm["ik_steps"], "timings_s": sm["timings_s"],
-        "min_norm_ik_steps": sn["ik_steps"],
+        "min_norm_ik_steps": sn["ik_steps"], "warm_up_s": warm, "warm_up_frames": WARM_FRAMES,
     }
 
 
@@ -149,6 +175,7 @@ def retarget_walk_fps() -> dict:
     model = Model()
     _warm_imports()
     walk, grf = _walk_clip()
+    warm = _warm_up(model, walk, grf)
     m = _walk_run(model, walk, grf, "muscle", "predictive")
     n = _walk_run(model, walk, grf, "min_norm", "predictive")
     st = _walk_run(model, walk, grf, "muscle", "stepwise")
@@ -167,4 +194,5 @@ def retarget_walk_fps() -> dict:
             "speedup_vs_stepwise": m["fps"] / max(st["fps"], 1e-9),
             # the same clip with each IK pass split in two processes (both cores; stitched, seam-checked)
             "two_processes": two, "two_process_fps": two["fps"],
-            "clip": "OpenSim gait2392 example walk (treadmill), 151 frames at 60 Hz, opensim_gait2392 map, --grf"}
+            "clip": "OpenSim gait2392 example walk (treadmill), 151 frames at 60 Hz, opensim_gait2392 map, --grf",
+            "warm_up_s": warm, "warm_up_frames": WARM_FRAMES}
