@@ -198,7 +198,11 @@ def retarget(clip: Clip | str | Path, model: Model | None = None, opts: Retarget
     else:
         guide = None
     t = clock()
-    states, log = track_pass(model, opts.criterion, q_ref, goals, opts, bar, guide)  # a clip is timed input
+    # with the dynamics below, the forces and feasibility come from the inverse dynamics: the IK's
+    # own statics at each returned posture would be discarded, so it is not solved
+    tracked_statics = not (opts.dynamics and len(goals) >= 3)
+    states, log = track_pass(model, opts.criterion, q_ref, goals, opts, bar, guide,  # a clip is timed input
+                             statics=tracked_statics)
     steps["final_pass"] = log["steps"]
     seams["final_pass"] = log.get("seam")
     timings["final_pass"] = clock() - t

@@ -263,8 +263,9 @@ def make_ik(model: Model, criterion: str, q_ref: np.ndarray, dynamic: bool, driv
     """The IK for a clip. `dynamic`: timed input, balance by the dynamics (`balance="dynamic"`),
     not by the COM over the support polygon (single support and flight have no static balance).
     `drive` (see `track_goals`): "predictive" allows position steps of `PREDICT_STEP_M`.
-    `statics` False: solves do not report the statics where the criterion does not need it (a
-    pass that only gives postures)."""
+    `statics` False: solves do not report the statics at the postures they return (the muscle
+    criterion's steps still solve their own): a pass that only gives postures, or one whose
+    forces come from the inverse dynamics afterwards."""
     from muscleik.ik import IK, IKConfig
 
     if drive not in DRIVES:
