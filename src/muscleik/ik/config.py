@@ -15,7 +15,10 @@ class Level(IntEnum):
     """Priorities of one IK step, highest first. A lower level never makes a higher one worse
     (beyond `ORDER_TOL`), with one exception: contact complementarity may shorten the pelvis's
     step toward its target (½, ¼, ⅛ of it) when the full step would lift a loaded heel that a
-    shorter one keeps down; the pelvis then gets there over more steps. Each task or limit
+    shorter one keeps down; the pelvis then gets there over more steps. And one made by
+    `IK.step`: a step that lifts a loaded heel is solved again with the ground-push rows
+    (FORCES) moved below contact complementarity, and kept if it keeps the heels down with the
+    pelvis as far along and the statics at its posture has a solution. Each task or limit
     object says its own level.
 
     HARD      joint limits, trust region, floor: always feasible (Δθ = 0 meets them), so the
