@@ -419,3 +419,19 @@ def test_walk_residuals_from_lab_angles_are_explained_by_the_measured_ground_for
     assert res["myolegs"]["residual_force_rms_n"]["lateral"] == pytest.approx(
         res["myolegs_abdomen"]["residual_force_rms_n"]["lateral"], rel=1e-3)
     assert main(["experiment", "walk-residuals", "--model", "myolegs"]) == 2
+
+
+@pytest.mark.parametrize("name", [None, "myolegs_abdomen"])
+def test_compiled_posture_terms_equal_the_array_versions_bit_for_bit(name):
+    """qpos, G and ∂G/∂θ of the evaluation (one compiled pass) against full_qpos_numpy,
+    _coupling_terms (the array versions): the same expressions, so the same bits; the knee's
+    dependents are exercised (G and its curvature are not the identity there)."""
+    model = Model(name)
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        q = model.integrate(model.standing_posture(), rng.normal(0, 0.5, model.n))
+        qpos, G, C = model._posture_terms(q, True, True)
+        G2, C2 = model._coupling_terms(q)
+        assert np.array_equal(qpos, model.full_qpos_numpy(q)) and np.array_equal(model.full_qpos(q), qpos)
+        assert np.array_equal(G, G2) and np.array_equal(C, C2)
+    assert np.abs(C).max() > 0 and not np.array_equal(G, model.G0)

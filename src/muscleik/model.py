@@ -157,6 +157,43 @@ def _rotz(angle: float) -> np.ndarray:
     return q
 
 
+def _posture_terms(q, qpos0, nq_root, n_root, jqpos, dep_adr, dep_madr, dep_dof, dep_col, coef, G0, want_qpos, want_coupling):
+    """`Model.full_qpos`, `coupling` and `coupling_curvature` of posture q in one pass (the same
+    expressions, in the same order, as the array versions kept beside them). Compiled: as array
+    operations these are some twenty small numpy calls on a handful of values each, about a
+    tenth of a model evaluation."""
+    qpos = qpos0.copy()
+    n = G0.shape[1]
+    G = np.empty((0, n))
+    C = np.empty((0, n))
+    if want_qpos:
+        for i in range(nq_root):
+            qpos[i] = q[i]
+        for k in range(jqpos.shape[0]):
+            qpos[jqpos[k]] = q[nq_root + k]
+        for k in range(dep_adr.shape[0]):
+            x = qpos[dep_madr[k]] - qpos0[dep_madr[k]]
+            c = coef[k]
+            qpos[dep_adr[k]] = qpos0[dep_adr[k]] + c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * c[4])))
+    if want_coupling:
+        G = G0.copy()
+        C = np.zeros(G0.shape)
+        for k in range(dep_adr.shape[0]):
+            x = q[nq_root + dep_col[k] - n_root] - qpos0[dep_madr[k]]
+            c = coef[k]
+            G[dep_dof[k], dep_col[k]] = c[1] + x * (2 * c[2] + x * (3 * c[3] + x * 4 * c[4]))
+            C[dep_dof[k], dep_col[k]] = 2 * c[2] + x * (6 * c[3] + x * 12 * c[4])
+    return qpos, G, C
+
+
+try:  # compiled (a dependency); without numba the same function runs as Python
+    import numba
+
+    _posture_terms = numba.njit(cache=True)(_posture_terms)
+except ImportError:  # pragma: no cover
+    numba = None
+
+
 class Model:
     """A MuJoCo muscle model with independent coordinates, loads and foot contact points.
 
@@ -293,6 +330,7 @@ class Model:
         self.n = self.n_root + len(joints)
         # Column of each independent coordinate, index into the reduced q vector.
         self._jqpos = m.jnt_qposadr[self.joint_ids]
+        self._jqpos_i = np.ascontiguousarray(self._jqpos, np.int64)
         self._jdof = m.jnt_dofadr[self.joint_ids]
         self.dep = []  # (qposadr, dofadr, master column, master qposadr, coefficients)
         col_of_joint = {int(j): self.n_root + k for k, j in enumerate(joints)}
@@ -551,8 +589,13 @@ class Model:
         return sum(t[2] for t in self._load_terms)
 
     # ------------------------------------------------------------------ postures
-    def full_qpos(self, q: np.ndarray) -> np.ndarray:
-        """Full MuJoCo qpos from independent coordinates, dependents from their polynomials."""
+    def _posture_terms(self, q: np.ndarray, want_qpos: bool, want_coupling: bool):
+        """(qpos, G, ∂G/∂θ's curvature) of posture q through the compiled `_posture_terms`."""
+        return _posture_terms(q, self.m.qpos0, self.nq_root, self.n_root, self._jqpos_i, self._dep_adr, self._dep_madr,
+                              self._dep_dof, self._dep_col, self._dep_coef, self.G0, want_qpos, want_coupling)
+
+    def full_qpos_numpy(self, q: np.ndarray) -> np.ndarray:
+        """`full_qpos` as array operations (the tests' second implementation)."""
         qpos = self.m.qpos0.copy()
         qpos[: self.nq_root] = q[: self.nq_root]
         qpos[self._jqpos] = q[self.nq_root:]
@@ -561,6 +604,10 @@ class Model:
             c = self._dep_coef
             qpos[self._dep_adr] = self.m.qpos0[self._dep_adr] + c[:, 0] + x * (c[:, 1] + x * (c[:, 2] + x * (c[:, 3] + x * c[:, 4])))
         return qpos
+
+    def full_qpos(self, q: np.ndarray) -> np.ndarray:
+        """Full MuJoCo qpos from independent coordinates, dependents from their polynomials."""
+        return self._posture_terms(np.asarray(q, float), True, False)[0]
 
     def theta(self, q: np.ndarray) -> np.ndarray:
         """(n,) independent coordinates of posture q, root entries 0 (what the path fit reads)."""
@@ -815,11 +862,10 @@ class Model:
         """
         q = self.check_posture(q)
         m, d = self.m, self.d
-        qpos = self.full_qpos(q)
+        qpos, G, curvature = self._posture_terms(q, True, True)
         d.qpos[:] = qpos
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
-        G, curvature = self._coupling_terms(q)
         if self._geometry == "fitted":
             length, B = self._fitted_paths(q, G)
         else:
