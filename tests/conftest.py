@@ -24,6 +24,16 @@ def squat(model):
     return model.squat_posture(0.15)
 
 
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    """A fresh, empty path-fit cache directory for one test."""
+    from muscleik import paths
+
+    d = tmp_path / "cache"
+    monkeypatch.setenv(paths.CACHE_ENV, str(d))
+    return d
+
+
 def pytest_collection_modifyitems(config, items):
     if os.environ.get("MUSCLEIK_HARDWARE") == "1":
         return

@@ -138,13 +138,6 @@ _XML = """
 """
 
 
-@pytest.fixture()
-def cache(tmp_path, monkeypatch):
-    d = tmp_path / "cache"
-    monkeypatch.setenv(paths.CACHE_ENV, str(d))
-    return d
-
-
 def _write(tmp_path, smooth=True):
     p = tmp_path / "wrap.xml"
     p.write_text(_XML.format(

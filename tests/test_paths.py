@@ -120,13 +120,6 @@ _XML = """
 """
 
 
-@pytest.fixture()
-def cache(tmp_path, monkeypatch):
-    d = tmp_path / "cache"
-    monkeypatch.setenv(paths.CACHE_ENV, str(d))
-    return d
-
-
 def _write(tmp_path, x=0.06):
     p = tmp_path / "arm.xml"
     p.write_text(_XML.format(x=x))

@@ -137,22 +137,16 @@ def _config(args):
 
 def _cycle(args) -> int:
     from muscleik import experiments as ex
-    from muscleik.model import ModelError
 
     depth = args.depth if args.depth is not None else 0.28
     if args.seeds is not None:
         return _cycle_seeds(args, depth)
-    try:
-        out = ex.run_squat_cycle(args.cycles, depth=depth, step=args.step,
-                                 config=_config(args), model=args.model, progress=_progress("squat-cycle"))
-    except (ModelError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    out = _run_written(args, f"squat_cycle_{args.criterion}.json", lambda: ex.run_squat_cycle(
+        args.cycles, depth=depth, step=args.step, config=_config(args), model=args.model,
+        progress=_progress("squat-cycle")))
+    if out is None:
         return 2
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"squat_cycle_{args.criterion}.json").write_text(dumps(out))
-    if args.json:
-        print(dumps(out))
-    else:
+    if not args.json:
         print(f"squat-cycle ({out['criterion']}, depth {100 * out['depth_m']:.0f} cm, {out['seconds']:.0f} s)")
         for k, c in enumerate(out["cycles"], 1):
             print(f"  cycle {k}: heels {1000 * c['bottom_heel_rise_m']:.1f} mm at the bottom, "
@@ -161,21 +155,32 @@ def _cycle(args) -> int:
     return 0
 
 
-def _cycle_seeds(args, depth: float) -> int:
-    from muscleik import experiments as ex
+def _run_written(args, filename: str, run):
+    """`run()`'s result written to `args.out`/filename (and printed with --json), or None after
+    printing the error of a bad model or argument."""
     from muscleik.model import ModelError
 
     try:
-        out = ex.run_squat_cycle_seeds(args.seeds, perturb=args.perturb, depth=depth, step=args.step,
-                                       config=_config(args), model=args.model, progress=_progress("squat-cycle seeds"))
+        out = run()
     except (ModelError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return None
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"squat_cycle_seeds_{args.criterion}.json").write_text(dumps(out))
+    (args.out / filename).write_text(dumps(out))
     if args.json:
         print(dumps(out))
-    else:
+    return out
+
+
+def _cycle_seeds(args, depth: float) -> int:
+    from muscleik import experiments as ex
+
+    out = _run_written(args, f"squat_cycle_seeds_{args.criterion}.json", lambda: ex.run_squat_cycle_seeds(
+        args.seeds, perturb=args.perturb, depth=depth, step=args.step, config=_config(args), model=args.model,
+        progress=_progress("squat-cycle seeds")))
+    if out is None:
+        return 2
+    if not args.json:
         print(f"squat-cycle from {out['seeds']} starts moved by N(0, {out['perturb_rad']:g}) rad (depth "
               f"{100 * out['depth_m']:.0f} cm, {100 * out['step_m']:.0f} cm frames, {out['seconds']:.0f} s): "
               f"{out['tiptoe']} end on tiptoe{' (seeds ' + ', '.join(map(str, out['tiptoe_seeds'])) + ')' if out['tiptoe'] else ''}, "
