@@ -13,9 +13,12 @@ pressure under the COM, clipped to the foot) and only the joint rows are solved 
 floating-base rows are reported as the balance residual.
 
 ∂f/∂θ comes from implicit differentiation of the KKT system with the active set fixed; the model
-derivatives it needs (∂B/∂θ, ∂J_c/∂θ, ∂τ/∂θ, ∂f_bounds/∂θ) are taken by forward differences of
-the MuJoCo model quantities (as MuJoCo's own mjd_* derivatives are), and the result is checked
-against finite differences of the whole solve in the tests.
+derivatives it needs (∂B/∂θ, ∂J_c/∂θ, ∂τ/∂θ, ∂f_bounds/∂θ) are in closed form on the fitted muscle
+geometry (the path polynomials' second derivatives, the chain formulas of muscleik.kinematics)
+and forward differences of the MuJoCo model quantities on the exact one (as MuJoCo's own mjd_*
+derivatives are); the result is checked against finite differences of the whole solve in the
+tests. A warm solve first checks (and may correct) the last active set in a compiled kernel;
+daqp solves what that does not.
 """
 
 from __future__ import annotations
