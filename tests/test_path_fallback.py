@@ -85,19 +85,25 @@ def test_abdomen_fitted_geometry_matches_mujoco_on_random_postures(abdomen, abdo
     assert np.ptp(np.array(L_exact), axis=0).min() > 0.03
 
 
+def _central_length_hessian(model, q, h=1e-5):
+    """(m, n, n) ∂²L/∂θ² by central differences of the evaluated moment arms (B = −∂L/∂θ);
+    the root columns are left zero."""
+    dB = np.zeros((len(model.muscle_names), model.n, model.n))
+    for c in range(model.n_root, model.n):
+        e = np.zeros(model.n)
+        e[c] = h
+        a, b = model.evaluate(model.integrate(q, e)), model.evaluate(model.integrate(q, -e))
+        dB[:, :, c] = -(a.B - b.B).T / (2 * h)
+    return dB
+
+
 def test_length_hessians_of_the_exact_muscles_match_central_differences(abdomen):
     """∂²L/∂θ² of every muscle (the erector spinae by differences of MuJoCo's moment arms, the
     others from the polynomials) against central differences of the evaluated moment arms."""
     ex = abdomen.path_fit.exact_muscles
     for q in _random_postures(abdomen, 2, seed=3, scale=0.5):
         H = abdomen.length_hessian(q)
-        h = 1e-5
-        dB = np.zeros_like(H)
-        for c in range(abdomen.n_root, abdomen.n):
-            e = np.zeros(abdomen.n)
-            e[c] = h
-            a, b = abdomen.evaluate(abdomen.integrate(q, e)), abdomen.evaluate(abdomen.integrate(q, -e))
-            dB[:, :, c] = -(a.B - b.B).T / (2 * h)
+        dB = _central_length_hessian(abdomen, q)
         H = H[:, abdomen.n_root:, abdomen.n_root:]
         dB = dB[:, abdomen.n_root:, abdomen.n_root:]
         assert np.abs(H - dB).max() <= 1e-4 * np.abs(dB).max()
@@ -251,12 +257,6 @@ def test_exact_muscles_over_the_coupled_knee(tmp_path, monkeypatch):
     assert np.abs(a.length[ex] - b.length[ex]).max() <= 1e-12 and np.abs(a.B[:, ex] - b.B[:, ex]).max() <= 1e-12
     H = tight.length_hessian(q)[over_knee]
     assert not tight._fd_plain  # the differences went through the dependents' polynomials and G
-    h = 1e-5
-    dB = np.zeros_like(H)
-    for c in range(tight.n_root, tight.n):
-        e = np.zeros(tight.n)
-        e[c] = h
-        p, m = tight.evaluate(tight.integrate(q, e)), tight.evaluate(tight.integrate(q, -e))
-        dB[:, :, c] = -(p.B[:, over_knee] - m.B[:, over_knee]).T / (2 * h)
+    dB = _central_length_hessian(tight, q)[over_knee]
     assert np.abs(H - dB).max() <= 1e-4 * np.abs(dB).max()
     assert np.abs(dB[:, knee, knee]).max() > 0.002  # the knee's curvature is in the check

@@ -771,7 +771,8 @@ class Model:
         return bid
 
     def _coupling_terms(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """`coupling` and `coupling_curvature` at q, from one evaluation of the polynomials."""
+        """`coupling` and `coupling_curvature` at q as array operations (the tests' second
+        implementation of the compiled `_posture_terms`)."""
         G = self.G0.copy()
         C = np.zeros((self.m.nv, self.n))
         if len(self._dep_adr):
@@ -783,24 +784,14 @@ class Model:
 
     def coupling(self, q: np.ndarray) -> np.ndarray:
         """G = ∂q_full/∂θ (nv × n) at q."""
-        G = self.G0.copy()
-        if len(self._dep_adr):
-            x = q[self.nq_root + self._dep_col - self.n_root] - self.m.qpos0[self._dep_madr]
-            c = self._dep_coef
-            G[self._dep_dof, self._dep_col] = c[:, 1] + x * (2 * c[:, 2] + x * (3 * c[:, 3] + x * 4 * c[:, 4]))
-        return G
+        return self._posture_terms(np.asarray(q, float), False, True)[1]
 
     def coupling_curvature(self, q: np.ndarray) -> np.ndarray:
         """(nv × n) second derivative of each dependent dof in its master coordinate at q.
 
         ∂G[dof, a]/∂θ_c is this for c = a (a dependent follows one master) and 0 otherwise.
         """
-        C = np.zeros((self.m.nv, self.n))
-        if len(self._dep_adr):
-            x = q[self.nq_root + self._dep_col - self.n_root] - self.m.qpos0[self._dep_madr]
-            c = self._dep_coef
-            C[self._dep_dof, self._dep_col] = 2 * c[:, 2] + x * (6 * c[:, 3] + x * 12 * c[:, 4])
-        return C
+        return self._posture_terms(np.asarray(q, float), False, True)[2]
 
     def integrate(self, q: np.ndarray, dtheta: np.ndarray) -> np.ndarray:
         """q ⊕ Δθ: root translation in world, root rotation in the local frame, joints added."""
