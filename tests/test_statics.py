@@ -307,7 +307,7 @@ def test_corrected_warm_active_sets_give_the_optimum_along_a_squat(model, correc
         assert np.abs(r.x - cold.x).max() <= 1e-7 * scale
         assert np.abs(model.evaluate(q).B @ r.forces + (st.J_contact.transpose(0, 2, 1) @ r.contact_forces[:, :, None])[..., 0].sum(0)
                       - st.tau_required).max() <= 1e-9 * np.abs(st.tau_required).max()
-    assert len(used) >= (45 if corrections else 30) and max(used) == min(corrections, max(used)), used
+    assert len(used) >= (45 if corrections else 30) and max(used) <= corrections, used
     if corrections:
         assert max(used) >= 1, used
 
