@@ -626,3 +626,52 @@ def test_solve_without_statics_gives_the_same_posture_and_leaves_the_end_statics
     assert n_without == n_with - 1 == with_statics.iterations  # one statics per step, none at the end
     assert "muscle capacity" in with_statics.residuals and "muscle capacity" not in without.residuals
     assert without.outcome is with_statics.outcome is Outcome.MET
+
+
+def _residual_written_out(rows, dtheta, level):
+    # Oracle: every row's violation written out one at a time, the norm per row set, the
+    # largest over the level's sets (0 without rows).
+    best = 0.0
+    for r in rows:
+        if r.level != level:
+            continue
+        v = []
+        for j in range(len(r)):
+            g = sum(float(a) * float(b) for a, b in zip(r.G[j], dtheta))
+            v.append(max(r.lo[j] - g, 0.0) + max(g - r.hi[j], 0.0))
+        best = max(best, float(np.sqrt(sum(x * x for x in v))))
+    return best
+
+
+def test_step_residual_of_one_level_is_the_residuals_read_at_that_level(model):
+    # `StepResult.residual(level)` computes only that level's rows: it must equal the full
+    # residual list read at the level, bit for bit (the IK compares it with thresholds), and the
+    # rows written out one at a time.
+    from muscleik.ik import StepResult
+
+    rng = np.random.default_rng(3)
+    n = 3
+    dtheta = rng.normal(size=n)
+    rows = (Rows(Level.CONTACT, "heel a", rng.normal(size=(2, n)), np.full(2, -np.inf), np.full(2, -0.5), "m"),
+            Rows(Level.PELVIS, "pelvis", rng.normal(size=(3, n)), np.ones(3), np.ones(3), "m"),
+            Rows.empty(Level.BALANCE, "empty", n, "m"),
+            Rows(Level.CONTACT, "heel b", rng.normal(size=(1, n)), np.full(1, -np.inf), np.full(1, -3.0), "m"),
+            Rows(Level.FORCES, "forces", rng.normal(size=(4, n)), -0.1 * np.ones(4), np.full(4, np.inf), "N",
+                 scale=0.5))
+    synthetic = StepResult(dtheta, StepStatus.TAKEN, rows)
+    # Mid-squat steps of the muscle IK: every level it stacks.
+    ik = IK(model, IKConfig())
+    steps = [synthetic]
+    for k in range(8):
+        steps.append(ik.advance(ik.pelvis0 + np.array([0.0, 0.0, -0.01 * (k + 1)])))
+    seen = set()
+    for sr in steps:
+        full = sr.residuals
+        for level in Level:
+            expected = max((r.value for r in full if r.level == level), default=0.0)
+            assert sr.residual(level) == expected, (level, sr.residual(level), expected)
+            assert sr.residual(level) == pytest.approx(_residual_written_out(sr.rows, sr.dtheta, level), rel=1e-9,
+                                                       abs=1e-12)
+            seen.add(level) if expected > 0 else None
+    assert {Level.CONTACT, Level.PELVIS, Level.FORCES} <= seen  # levels with something left, not only zeros
+    assert synthetic.residual(Level.BALANCE) == 0.0 and synthetic.residual(Level.CONTACT) > 0

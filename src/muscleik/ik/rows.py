@@ -48,7 +48,10 @@ class Rows:
 
     def residual(self, dtheta: np.ndarray) -> float:
         """Euclidean norm of the violation (in `unit`)."""
-        return float(np.linalg.norm(self.violation(dtheta))) if len(self) else 0.0
+        if not len(self):
+            return 0.0
+        v = self.violation(dtheta)
+        return math.sqrt(v @ v)  # np.linalg.norm's own formula for a vector, without its overhead
 
 
 def clip_norm(e: np.ndarray, limit: float) -> np.ndarray:

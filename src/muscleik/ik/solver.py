@@ -73,8 +73,9 @@ class StepResult:
         return residuals(self.rows, self.dtheta)
 
     def residual(self, level: Level) -> float:
-        """Largest residual of a level (0 when it had no rows)."""
-        return max((r.value for r in self.residuals if r.level == level), default=0.0)
+        """Largest residual of a level (0 when it had no rows): `residuals` read at one level,
+        computed for that level's rows only (the IK asks for one level at every step)."""
+        return max((r.residual(self.dtheta) for r in self.rows if r.level == level and len(r)), default=0.0)
 
 
 @dataclass(frozen=True)
