@@ -152,6 +152,22 @@ def _write(tmp_path, smooth=True):
     return p
 
 
+def test_an_evaluation_with_hessians_completes_the_exact_muscles_blocks(abdomen):
+    """The state's Hessians carry the polynomial muscles' blocks; `length_hessians(q, state)`
+    fills in the erector spinae's (MuJoCo's moment arms differenced) once, with the bits of a
+    fresh `length_hessians(q)`."""
+    ex = abdomen.path_fit.exact_muscles
+    for q in _random_postures(abdomen, 3, seed=11, scale=0.5):
+        st = abdomen.evaluate(q, hessians=True)
+        assert not st.muscle_hessians.complete
+        assert not st.muscle_hessians.blocks[ex].any()  # not yet filled in
+        fresh = abdomen.length_hessians(q)
+        H = abdomen.length_hessians(q, st)
+        assert H is st.muscle_hessians and H.complete
+        assert np.array_equal(H.blocks, fresh.blocks)
+        assert np.abs(H.blocks[ex]).max() > 0
+
+
 def test_a_path_that_flips_sides_of_a_cylinder_is_left_to_mujoco(tmp_path, cache):
     f = _write(tmp_path)
     fitted, exact = Model(f), Model(f, geometry="exact")

@@ -89,6 +89,27 @@ def test_compiled_and_array_evaluations_of_the_fit_agree(fitted):
             assert np.abs(a - b).max() <= 1e-12 * max(1.0, np.abs(b).max())
 
 
+def test_an_evaluation_with_hessians_gives_the_same_bits_as_the_separate_passes(fitted):
+    """`evaluate(hessians=True)` computes ∂²L/∂θ² in the pass that gives the lengths; the IK
+    reads it from the state. Its lengths, moment arms and Hessians must be the bits of the
+    evaluation without them and of `length_hessians` (the IK's postures are reproduced bit for bit)."""
+    for q in _random_postures(fitted, 5, seed=7):
+        plain = fitted.evaluate(q)
+        st = fitted.evaluate(q, hessians=True)
+        assert plain.muscle_hessians is None
+        assert np.array_equal(st.length, plain.length) and np.array_equal(st.B, plain.B)
+        fresh = fitted.length_hessians(q)
+        H = fitted.length_hessians(q, st)
+        assert H is st.muscle_hessians  # taken from the state, no second pass
+        assert np.array_equal(H.blocks, fresh.blocks)
+        # a state of another posture is not used
+        q2 = q.copy()
+        q2[fitted.nq_root] += 0.1
+        other = fitted.length_hessians(q2, st)
+        assert other is not st.muscle_hessians
+        assert np.array_equal(other.blocks, fitted.length_hessians(q2).blocks)
+
+
 # ---------------------------------------------------------------------- cache
 _XML = """
 <mujoco>

@@ -138,6 +138,9 @@ class State:
     body_mat: dict = field(default_factory=dict)  # name -> (3,3)
     J_body: dict = field(default_factory=dict)  # name -> (6, n) [linear; angular] at body origin
     kinematic_terms: KinematicTerms | None = None  # what the second derivatives need
+    # ∂²L/∂θ² of the fitted muscles, when the evaluation was asked for them (`evaluate(hessians=True)`);
+    # read through `Model.length_hessians(q, state)`, which completes the exact muscles' blocks.
+    muscle_hessians: "MuscleHessians | None" = None
 
     def kinematic_derivatives(self) -> KinematicDerivatives:
         """∂J_contact/∂θ and ∂τ_gravity/∂θ at this posture, from this evaluation (no MuJoCo call)."""
@@ -624,16 +627,25 @@ class Model:
         """
         return self.length_hessians(q).dense()
 
-    def length_hessians(self, q: np.ndarray) -> "MuscleHessians":
+    def length_hessians(self, q: np.ndarray, state: State | None = None) -> "MuscleHessians":
         """`length_hessian` kept per muscle over the coordinates it crosses, with the
         contractions the statics needs (see `muscleik.paths.MuscleHessians`).
 
         Fitted muscles: the polynomials' second derivatives. Muscles on MuJoCo's path: forward
         differences of MuJoCo's own moment arms (which are exact, analytic in the path) over the
         coordinates they cross, one model pass per such coordinate, on a private MjData.
+
+        `state`: an evaluation at q made with `hessians=True` already holds the fitted blocks
+        (the same bits); they are taken from it (and completed there) instead of a second pass.
         """
         if self.path_fit is None or self._geometry != "fitted":
             raise ModelError("length_hessian needs geometry='fitted'")
+        H = state.muscle_hessians if state is not None else None
+        if H is not None and np.array_equal(state.q, q):
+            if not H.complete:
+                self._exact_hessian_blocks(q, H.blocks)
+                H.complete = True
+            return H
         H = self.path_fit.hessians(self.theta(q))
         if len(self.path_fit.exact_muscles):
             self._exact_hessian_blocks(q, H.blocks)
@@ -675,11 +687,17 @@ class Model:
         mujoco.mju_sparse2dense(self._moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
         return d.actuator_length[a].copy(), -(self._moment[a] @ G).T
 
-    def _fitted_paths(self, q: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Lengths (m,) and moment arms (n, m) of the fitted geometry at q, where `evaluate` has
-        just run the kinematics of self.d: the polynomials, and MuJoCo's path for the muscles the
-        fit leaves to it."""
-        length, dL = self.path_fit.lengths(self.theta(q))
+    def _fitted_paths(self, q: np.ndarray, G: np.ndarray, hessians: bool = False):
+        """Lengths (m,), moment arms (n, m) and (with `hessians`, else None) the fitted muscles'
+        `MuscleHessians` (exact muscles' blocks not yet filled in) of the fitted geometry at q,
+        where `evaluate` has just run the kinematics of self.d: the polynomials, and MuJoCo's
+        path for the muscles the fit leaves to it."""
+        H = None
+        if hessians:
+            length, dL, H = self.path_fit.lengths_and_hessians(self.theta(q))
+            H.complete = not len(self.path_fit.exact_muscles)
+        else:
+            length, dL = self.path_fit.lengths(self.theta(q))
         B = -dL.T
         ex = self.path_fit.exact_muscles
         if len(ex):
@@ -691,7 +709,7 @@ class Model:
                 self._exact_last = (q.copy(), self.d.qpos.copy(), G.copy(), J)
             else:
                 length[ex], B[:, ex] = self._exact_paths(self.d, G)
-        return length, B
+        return length, B, H
 
     def _exact_hessian_blocks(self, q: np.ndarray, blocks: np.ndarray) -> None:
         """Write the exact muscles' ∂²L/∂θ² blocks (over the coordinates each crosses, in the
@@ -845,11 +863,15 @@ class Model:
         return q
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self, q: np.ndarray, bodies: Sequence[str] = (), *, bounds: bool = True) -> State:
+    def evaluate(self, q: np.ndarray, bodies: Sequence[str] = (), *, bounds: bool = True,
+                 hessians: bool = False) -> State:
         """All model quantities at posture q (see `State`). `bodies`: also their poses/Jacobians.
 
         `bounds=False` skips the muscle force bounds (left as NaN): the finite differences of
         the sensitivity need only the geometry, the bounds' derivatives are analytic.
+        `hessians=True` (fitted geometry): the muscles' ∂²L/∂θ² come from the same pass over the
+        polynomials as the lengths and are kept in the state (`State.muscle_hessians`), for the
+        sensitivity at this posture (`length_hessians(q, state)`).
         """
         q = self.check_posture(q)
         m, d = self.m, self.d
@@ -857,8 +879,9 @@ class Model:
         d.qpos[:] = qpos
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
+        hess = None
         if self._geometry == "fitted":
-            length, B = self._fitted_paths(q, G)
+            length, B, hess = self._fitted_paths(q, G, hessians)
         else:
             mujoco.mj_tendon(m, d)
             mujoco.mj_transmission(m, d)
@@ -931,7 +954,8 @@ class Model:
                              point_dofs=self._point_dofs, point_anc=self._point_anc, dof_coord=self._dof_coord)
         st = State(q=q.copy(), qpos=qpos, G=G, length=length, B=B, f_min=f_min, f_max=f_max,
                    df_min_dL=dmin, df_max_dL=dmax, com=com_sum / mass, J_com=Jcom_sum / mass,
-                   total_mass=mass, tau_gravity=tau, contact_pos=cpos, J_contact=Jcon, kinematic_terms=kin)
+                   total_mass=mass, tau_gravity=tau, contact_pos=cpos, J_contact=Jcon, kinematic_terms=kin,
+                   muscle_hessians=hess)
         for j, (name, bid) in enumerate(zip(bodies, ids)):
             st.body_pos[name] = d.xpos[bid].copy()
             st.body_mat[name] = d.xmat[bid].reshape(3, 3).copy()

@@ -141,6 +141,7 @@ def _evaluate_groups(theta, coords, ncoords, centre, half, exps, nterms, coef, o
     ddpw = np.empty((Dmax, pmax + 1))
     Kmax = 1 + Dmax + Dmax * (Dmax + 1) // 2
     buf = np.empty(Tmax * Kmax)
+    buf1 = np.empty(Tmax * (1 + Dmax))
     pv = np.empty(Dmax)
     for g in range(G):
         D = ncoords[g]
@@ -182,12 +183,23 @@ def _evaluate_groups(theta, coords, ncoords, centre, half, exps, nterms, coef, o
                                 h *= pv[r]
                         phi[k, j] = h
                         j += 1
-        R = np.dot(coef[offsets[g]: offsets[g + 1]].reshape(M, T), phi)  # (M, K)
+        C = coef[offsets[g]: offsets[g + 1]].reshape(M, T)
+        R = np.dot(C, phi)  # (M, K)
+        R1 = R
+        if hessian:
+            # L and ∂L from the value and gradient patterns alone: the same product as the
+            # pass without Hessians, so that both give the same bits (BLAS may sum a wider
+            # product in another order).
+            phi1 = buf1[: T * (1 + D)].reshape(T, 1 + D)
+            for k in range(T):
+                for j in range(1 + D):
+                    phi1[k, j] = phi[k, j]
+            R1 = np.dot(C, phi1)
         for i in range(M):
             mu = muscles[g, i]
-            L[mu] = R[i, 0]
+            L[mu] = R1[i, 0]
             for s in range(D):
-                dL[mu, coords[g, s]] = R[i, 1 + s] / half[g, s]
+                dL[mu, coords[g, s]] = R1[i, 1 + s] / half[g, s]
             if hessian:
                 j = 1 + D
                 for s in range(D):
@@ -209,6 +221,7 @@ class MuscleHessians:
 
     def __init__(self, blocks: np.ndarray, coords: np.ndarray, n: int):
         self.blocks, self.coords, self.n = blocks, coords, n
+        self.complete = True  # False while the blocks of a fit's exact muscles are still to be filled in
         m, D = coords.shape
         self._flat = (coords[:, :, None] * (n + 1) + coords[:, None, :]).ravel()
 
@@ -365,6 +378,17 @@ class PathFit:
         H = np.zeros((m,) + self._no_hessian.shape[1:])
         _evaluate_groups(np.asarray(theta, float), *self._kernel_args, L, dL, H, True)
         return L, dL, MuscleHessians(H, self._muscle_coords, n).dense()
+
+    def lengths_and_hessians(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, "MuscleHessians"]:
+        """`lengths(θ)` and `hessians(θ)` from one pass over the terms (the same bits as the two
+        calls)."""
+        if numba is None:
+            return self.lengths_numpy(theta) + (self.hessians(theta),)
+        m, n = self.n_muscles, self.n
+        L, dL = np.zeros(m), np.zeros((m, n))
+        H = np.zeros((m,) + self._no_hessian.shape[1:])
+        _evaluate_groups(np.asarray(theta, float), *self._kernel_args, L, dL, H, True)
+        return L, dL, MuscleHessians(H, self._muscle_coords, n)
 
     def hessians(self, theta: np.ndarray) -> "MuscleHessians":
         """∂²L/∂θ² of every muscle at θ, each over the coordinates it crosses (see `MuscleHessians`;

@@ -1155,7 +1155,7 @@ class Statics:
         n, nx, nr = m.n, A.shape[1], A.shape[0]
         cs = np.asarray(coords, int)
         nc = len(cs)
-        H = m.length_hessians(st.q)
+        H = m.length_hessians(st.q, st)
         kin = st.kinematic_terms
         pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)  # pyramid columns J_iᵀ D
         db = np.zeros((nc, nr))

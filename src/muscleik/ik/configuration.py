@@ -61,7 +61,7 @@ class Configuration:
     @property
     def state(self) -> State:
         if self._state is None:
-            self._state = self.model.evaluate(self._q, bodies=self.bodies)
+            self._state = self.model.evaluate(self._q, bodies=self.bodies, hessians=self.config.criterion == "muscle")
         return self._state
 
     @property
@@ -81,7 +81,7 @@ class Configuration:
         """The static optimisation at this posture (with `statics_options`)."""
         if self._statics is None:
             if not np.isfinite(self.state.f_max).all():  # a state evaluated without force bounds
-                self._state = self.model.evaluate(self._q, bodies=self.bodies)
+                self._state = self.model.evaluate(self._q, bodies=self.bodies, hessians=self.config.criterion == "muscle")
             self._statics = self.statics.solve(self.state, self.contact_mask, **self.statics_options)
         return self._statics
 

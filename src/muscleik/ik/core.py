@@ -284,9 +284,10 @@ class IK:
         before = None
         d = sr.dtheta
         conf = self.configuration
+        muscle = self.config.criterion == "muscle"  # the force bounds and Hessians the next step needs
         for k in range(HALVINGS + 1):
             q = self.model.integrate(conf.q, d)
-            st = self.model.evaluate(q, bodies=conf.bodies, bounds=self.config.criterion == "muscle")
+            st = self.model.evaluate(q, bodies=conf.bodies, bounds=muscle, hessians=muscle)
             after = violation(st)
             if after > HARD_TOL and before is None:
                 before = violation(conf.state)
