@@ -154,6 +154,15 @@ class State:
         return -self.tau_gravity
 
 
+# S·w = w × r for every contact point at once (S = [r]ᵀ×, S[0, 1] = r_z, S[0, 2] = −r_y, ...):
+# the six off-diagonal entries of each 3×3 S (flat index), the entry of r each takes, its sign.
+_SKEW_AT = np.array([1, 2, 3, 5, 6, 7])
+_SKEW_FROM = np.array([2, 1, 2, 0, 1, 0])
+_SKEW_SIGN = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0])
+_NO_WRENCH = np.zeros((0, 3))
+_NO_WRENCH.setflags(write=False)
+
+
 def _rotz(angle: float) -> np.ndarray:
     q = np.zeros(4)
     mujoco.mju_axisAngle2Quat(q, np.array([0.0, 0.0, 1.0]), angle)
@@ -254,6 +263,10 @@ class Model:
         self._jacr = np.zeros((3, self.m.nv))
         self._moment = np.zeros((self.m.nu, self.m.nv))
         self._nan_muscles = np.full(len(self.muscle_ids), np.nan)
+        self._root_body = 1 if self.m.nbody > 1 else 0
+        self._gravity = np.array([0.0, 0.0, -GRAVITY])
+        self._gravity.setflags(write=False)
+        self._jac_plans: dict = {}  # bodies -> what `evaluate` fills their Jacobians into (`_jacobian_plan`)
         self._body_ids: dict[str, int] = {}
         self._geometry = "exact"
         self._chain = None  # see exact_path_route
@@ -779,6 +792,20 @@ class Model:
             blk = -dBc[np.ix_(idx, idx)][:, :, k].T  # [s, t] = −∂B_s/∂θ_t = ∂²L/∂θ_s∂θ_t
             blocks[i, : len(idx), : len(idx)] = 0.5 * (blk + blk.T)
 
+    def _jacobian_plan(self, bodies: tuple) -> tuple:
+        """(body ids of `bodies`, a (feet + bodies, 6, nv) buffer, [(linear rows, angular rows,
+        body id)] of every foot segment and body): made once per tuple of bodies, so that an
+        evaluation's Jacobian calls write into views made in advance. The buffer is only read
+        into new arrays (products and gathers), never handed out."""
+        plan = self._jac_plans.get(bodies)
+        if plan is None:
+            ids = [self._body_id(name) for name in bodies]
+            feet = [int(b) for b in self._contact_bodies] if self.contacts else []
+            Jb = np.empty((len(feet) + len(ids), 6, self.m.nv))
+            plan = (ids, Jb, [(Jb[j, :3], Jb[j, 3:], bid) for j, bid in enumerate(feet + ids)], len(feet))
+            self._jac_plans[bodies] = plan
+        return plan
+
     def _body_id(self, name: str) -> int:
         bid = self._body_ids.get(name)
         if bid is None:
@@ -893,12 +920,12 @@ class Model:
             f_min, f_max, dmin, dmax = force_bounds(self.muscle, length)
         else:
             f_min = f_max = dmin = dmax = self._nan_muscles
-        root = 1 if m.nbody > 1 else 0
+        root = self._root_body
         mujoco.mj_jacSubtreeCom(m, d, self._jac, root)
         Jc = self._jac @ G
-        M = self.body_mass
-        gvec = np.array([0.0, 0.0, -GRAVITY])
-        com_sum = M * d.subtree_com[root].copy()
+        M = float(m.body_subtreemass[root])
+        gvec = self._gravity
+        com_sum = M * d.subtree_com[root]
         Jcom_sum = M * Jc
         tau = M * (Jc.T @ gvec)
         mass = M
@@ -918,12 +945,9 @@ class Model:
         # One Jacobian per foot segment and per requested body, all carried through G by one
         # product; contact points follow from their segment's (v = v_b + ω × r): far fewer
         # MuJoCo calls than one mj_jac per point.
-        ids = [self._body_id(name) for name in bodies]
-        feet = list(self._contact_bodies) if k else []
-        nb = len(feet)
-        Jb = np.empty((nb + len(ids), 6, m.nv))
-        for j, bid in enumerate(feet + ids):
-            mujoco.mj_jacBody(m, d, Jb[j, :3], Jb[j, 3:], bid)
+        ids, Jb, views, nb = self._jacobian_plan(tuple(bodies))
+        for jp, jr, bid in views:
+            mujoco.mj_jacBody(m, d, jp, jr, bid)
         JbG_all = Jb @ G
         if k:
             xmat = d.xmat[self._contact_body].reshape(-1, 3, 3)
@@ -932,9 +956,7 @@ class Model:
             JbG = JbG_all[self._contact_slot]  # (k, 6, n)
             # v = v_body + ω × r for every point at once: [r]ᵀ× applied to the angular rows.
             S = np.zeros((len(r), 3, 3))
-            S[:, 0, 1], S[:, 0, 2] = r[:, 2], -r[:, 1]
-            S[:, 1, 0], S[:, 1, 2] = -r[:, 2], r[:, 0]
-            S[:, 2, 0], S[:, 2, 1] = r[:, 1], -r[:, 0]
+            S.reshape(-1, 9)[:, _SKEW_AT] = r[:, _SKEW_FROM] * _SKEW_SIGN
             Jcon = JbG[:, :3] + S @ JbG[:, 3:]
             Jfull = Jb[self._contact_slot]
             w_pts = Jfull[:, 3:]
@@ -950,7 +972,7 @@ class Model:
             w_pts = np.concatenate([w_pts, np.array(load_w)])
         kin = KinematicTerms(G=G, curvature=curvature, cdof=d.cdof.copy(), com_offset=off, dof_mass=self._dof_mass,
                              anc=self._dof_anc, J_points=J_pts, w_points=w_pts, n_contacts=k,
-                             load_wrench=np.array(load_F).reshape(-1, 3), gravity=gvec,
+                             load_wrench=np.array(load_F).reshape(-1, 3) if load_F else _NO_WRENCH, gravity=gvec,
                              point_dofs=self._point_dofs, point_anc=self._point_anc, dof_coord=self._dof_coord)
         st = State(q=q.copy(), qpos=qpos, G=G, length=length, B=B, f_min=f_min, f_max=f_max,
                    df_min_dL=dmin, df_max_dL=dmax, com=com_sum / mass, J_com=Jcom_sum / mass,

@@ -219,11 +219,16 @@ class MuscleHessians:
     (`blocks` (m, D, D) over `coords` (m, D), padded with the dummy coordinate n): the dense
     (m, n, n) array is mostly zeros, and what the statics needs are its contractions."""
 
-    def __init__(self, blocks: np.ndarray, coords: np.ndarray, n: int):
+    def __init__(self, blocks: np.ndarray, coords: np.ndarray, n: int, flat: np.ndarray | None = None):
         self.blocks, self.coords, self.n = blocks, coords, n
         self.complete = True  # False while the blocks of a fit's exact muscles are still to be filled in
-        m, D = coords.shape
-        self._flat = (coords[:, :, None] * (n + 1) + coords[:, None, :]).ravel()
+        # Where each block entry goes in the flattened (n + 1)² matrix (given by a fit, which
+        # makes every evaluation's Hessians over the same coordinates).
+        self._flat = self.flat_index(coords, n) if flat is None else flat
+
+    @staticmethod
+    def flat_index(coords: np.ndarray, n: int) -> np.ndarray:
+        return (coords[:, :, None] * (n + 1) + coords[:, None, :]).ravel()
 
     def dense(self) -> np.ndarray:
         """(m, n, n)."""
@@ -354,6 +359,9 @@ class PathFit:
             mc[self.group_muscles[g, : M[g]]] = self.group_coords[g]
         mc[self.exact_muscles, : self.exact_coords.shape[1]] = self.exact_coords
         object.__setattr__(self, "_muscle_coords", mc)
+        mflat = MuscleHessians.flat_index(mc, n)
+        mflat.setflags(write=False)  # shared by every evaluation's MuscleHessians
+        object.__setattr__(self, "_muscle_flat", mflat)
         object.__setattr__(self, "_no_hessian", np.zeros((1, D, D)))
         object.__setattr__(self, "_kernel_args", (
             np.ascontiguousarray(self.group_coords, np.int64), np.ascontiguousarray(dims, np.int64),
@@ -388,7 +396,7 @@ class PathFit:
         L, dL = np.zeros(m), np.zeros((m, n))
         H = np.zeros((m,) + self._no_hessian.shape[1:])
         _evaluate_groups(np.asarray(theta, float), *self._kernel_args, L, dL, H, True)
-        return L, dL, MuscleHessians(H, self._muscle_coords, n)
+        return L, dL, MuscleHessians(H, self._muscle_coords, n, self._muscle_flat)
 
     def hessians(self, theta: np.ndarray) -> "MuscleHessians":
         """∂²L/∂θ² of every muscle at θ, each over the coordinates it crosses (see `MuscleHessians`;
@@ -401,7 +409,7 @@ class PathFit:
             H = dense[np.arange(m)[:, None, None], self._muscle_coords[:, :, None], self._muscle_coords[:, None, :]]
         else:
             _evaluate_groups(np.asarray(theta, float), *self._kernel_args, np.zeros(m), np.zeros((m, n)), H, True)
-        return MuscleHessians(H, self._muscle_coords, n)
+        return MuscleHessians(H, self._muscle_coords, n, self._muscle_flat)
 
     def lengths_numpy(self, theta: np.ndarray, hessian: bool = False):
         """`lengths` as array operations (the evaluation where numba is not installed, and the
