@@ -396,3 +396,75 @@ def test_an_infeasible_verdict_is_checked_not_trusted(model, squat, monkeypatch)
     r = lying.solve(st, warm=False)
     assert r.feasible
     np.testing.assert_allclose(r.forces, ref.forces, atol=1e-6)
+
+
+def _squat_path(model, count, depth=0.12):
+    q0, q1 = model.standing_posture(), model.squat_posture(depth)
+    for k in range(count):
+        q = model.integrate(q0, model.difference(q1, q0) * k / (count - 1))
+        q[2] += max(0.0, -model.evaluate(q).contact_pos[:, 2].min())
+        yield q
+
+
+@pytest.mark.parametrize("options,least", [({}, 20), ({"heel_pad": 0.01}, 20), ({"residual_weight": 5.0}, 20),
+                                           ({"heel_pad": 0.005, "pad_stiffness": 2e4}, 2)])  # active pad rows
+def test_the_compiled_kkt_solve_gives_the_arrays_bits_along_a_squat(model, options, least):
+    """∂x/∂θ from the compiled kernel equals the array version bit for bit (the IK's path is
+    known to change with 1e-9 changes of ∂f/∂θ), with the statics' own factorisation and without
+    it, with heel-pad rows and with root residual columns; the kernel is the one used."""
+    from muscleik import statics as S
+
+    options = dict(options)
+    solve_kw = {"residual_weight": options.pop("residual_weight")} if "residual_weight" in options else {}
+    s = Statics(model, **options)
+    checked = {True: 0, False: 0}
+    pad_rows = 0
+    for q in _squat_path(model, 30):
+        st = model.evaluate(q)
+        r = s.solve(st, **solve_kw)
+        if not r.feasible:
+            continue
+        d = s.problem_derivatives(q, r, st)
+        pad_rows += len(d.b) > model.n
+        for factor in ([d.factor, None] if d.factor is not None else [None]):
+            d.factor = factor
+            compiled = d._solve_kkt_compiled(n=model.n)
+            assert compiled is not None
+            arrays = d.solve_kkt_numpy()
+            assert np.array_equal(compiled[:, d.coords], arrays)
+            assert not compiled[:, [c for c in range(model.n) if c not in d.coords]].any()
+            assert np.array_equal(d.solve_kkt(), arrays)
+            nu = np.linspace(-1.0, 1.0, len(d.b)) * 1e2
+            assert np.array_equal(d.solve_kkt(nu), d.solve_kkt_numpy(nu))
+            checked[factor is not None] += 1
+        f, x = s.sensitivity(q, r, st, full=True, derivs=d)
+        assert np.array_equal(x[:, d.coords], d.solve_kkt_numpy()) and np.array_equal(f, x[: len(r.forces)])
+    assert S._KKT_KERNEL_OK is True
+    assert checked[False] >= least and checked[True] >= least // 2, checked
+    assert pad_rows == (checked[False] if options.get("pad_stiffness") else 0)
+
+
+def test_a_compiled_kkt_solve_that_differs_from_the_arrays_is_not_used(model, squat, monkeypatch):
+    """The first compiled ∂x/∂θ of a process is checked against the array version; one that
+    differs in the last bit (a BLAS that sums in another order) is reported and not used."""
+    from muscleik import statics as S
+
+    kernel = S._kkt_kernel
+
+    def off_by_a_bit(*args):
+        ok = kernel(*args)
+        out = args[-1]
+        out[np.nonzero(out)[0][0], np.nonzero(out)[1][0]] *= 1 + 2**-52
+        return ok
+
+    monkeypatch.setattr(S, "_kkt_kernel", off_by_a_bit)
+    monkeypatch.setattr(S, "_KKT_KERNEL_OK", None)
+    s = Statics(model)
+    st = model.evaluate(squat)
+    r = s.solve(st)
+    d = s.problem_derivatives(squat, r, st)
+    with pytest.warns(RuntimeWarning, match="differs from the array version"):
+        f = s.sensitivity(squat, r, st, derivs=d)
+    assert S._KKT_KERNEL_OK is False
+    assert d._solve_kkt_compiled(n=model.n) is None
+    assert np.array_equal(f, s.sensitivity(squat, r, st, derivs=d)) and np.array_equal(f[:, d.coords], d.solve_kkt_numpy()[: len(r.forces)])

@@ -23,6 +23,7 @@ daqp solves what that does not.
 
 from __future__ import annotations
 
+import ctypes
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -170,6 +171,7 @@ class ProblemDerivatives:
     friction_basis: np.ndarray | None = None  # (3, 4) pyramid edges D
     factor: ActiveSetSolution | None = None  # the statics' KKT factorisation, when it is this system's
     _contact_dJ: np.ndarray | None = field(default=None, repr=False)
+    _coords_arr: tuple | None = field(default=None, repr=False)
 
     @property
     def columns(self):
@@ -254,8 +256,69 @@ class ProblemDerivatives:
         With the diagonal Hessian the KKT matrix [[H_F, A_Fᵀ], [A_F, 0]] is solved through its
         Schur complement S = A_F H_F⁻¹ A_Fᵀ (rows × rows, small), Cholesky-factored once for the
         multipliers and every coordinate; a rank-deficient A_F falls back to a least-squares
-        solve of the whole KKT matrix.
+        solve of the whole KKT matrix. Computed by `_kkt_kernel` where it applies (the same
+        operations in the same order as `solve_kkt_numpy`, so the same bits), else by the arrays.
         """
+        out = self._solve_kkt_compiled(nu)
+        if out is not None:
+            return out[:, self.coords]
+        return self.solve_kkt_numpy(nu)
+
+    def _solve_kkt_compiled(self, nu: np.ndarray | None = None, n: int | None = None) -> np.ndarray | None:
+        """`solve_kkt` through `_kkt_kernel` as (nx, n) (n: the model's coordinates, default the
+        Hessians'), zero in the columns not differentiated; None where the kernel does not apply
+        (dense ∂A/∂θ, no compiled kinematics, a Schur complement that is not positive definite,
+        or a kernel found not to reproduce the arrays' bits, see `_kkt_kernel_agrees`)."""
+        global _KKT_KERNEL_OK
+        H, kin = self.muscle_hessians, self.kinematics
+        if (_KKT_KERNEL_OK is False or self.dA_dense is not None or H is None or kin is None
+                or not kin.compiled or (n is not None and n != H.n)):
+            return None
+        fixed, x, A, h = self.fixed, self.x, self.A, self.hessian
+        free = ~fixed
+        if self.factor is not None:  # the statics' own factorisation of this active set
+            cho, AfH, Af = self.factor.cho, self.factor.AfH, self.factor.Af
+        else:
+            Af = A[:, free]
+            AfH = Af * (1.0 / h[free])
+            cho, info = scipy.linalg.lapack.dpotrf(AfH @ Af.T, lower=1)
+            if info != 0:
+                return None
+        if not (H.blocks.flags.c_contiguous and _contiguous(Af) and _contiguous(AfH)):
+            return None  # the kernel's BLAS calls are numpy's for these layouts only
+        nu_given = nu is not None
+        if nu is None:
+            nu = -scipy.linalg.lapack.dpotrs(cho, Af @ x[free], lower=1)[0]
+        pts, nm, nh = self.points, self.n_muscles, H.n
+        k = len(pts)
+        if k:
+            F = x[nm:nm + 4 * k].reshape(k, 4) @ self.friction_basis.T  # (k', 3) point forces, as in `dA_x`
+            K = kin.force_stiffness(F, pts)
+            Z = kin.contracted_point_derivatives(nu[:nh], pts)
+        else:
+            K, Z = _EMPTY2, _EMPTY3
+        coords = self._coord_array()
+        out = np.zeros((len(x), nh))
+        ok = _kkt_kernel(H.blocks, H.coords, nh, x, nu, K, Z, self.friction_basis, coords, fixed,
+                         self.db, self.dbound, A, h, AfH, Af, cho, out)
+        if not ok:
+            return None
+        if _KKT_KERNEL_OK is None:
+            _KKT_KERNEL_OK = _kkt_kernel_agrees(out[:, coords], self.solve_kkt_numpy(nu if nu_given else None))
+            if not _KKT_KERNEL_OK:
+                return None
+        return out
+
+    def _coord_array(self) -> np.ndarray:
+        """`coords` as an int64 array (kept: the coordinates do not change)."""
+        c = self._coords_arr
+        if c is None or c[0] is not self.coords:
+            c = self._coords_arr = (self.coords, np.asarray(self.coords, np.int64))
+        return c[1]
+
+    def solve_kkt_numpy(self, nu: np.ndarray | None = None) -> np.ndarray:
+        """`solve_kkt` as array operations: dense ∂A/∂θ, models without the compiled terms, and
+        the reference the compiled kernel is checked against."""
         free = ~self.fixed
         fixed = self.fixed
         A, x, h = self.A, self.x, self.hessian
@@ -430,10 +493,184 @@ def _active_set_kernel(A, b, lower, upper, h, fixed0, at_lo0, tol, corrections):
     return -1, x, nu, fixed, g, L, AfH, Af
 
 
+# ---------------------------------------------------------------------- compiled ∂x/∂θ
+# Why by hand: `ProblemDerivatives.solve_kkt_numpy` is ≈ 40 small array operations (the Hessian
+# contractions, their scatter into the coordinates' columns, the fixed/free splits), each ≈ 1 µs of
+# numpy's call overhead on matrices of 20 × 120. The KKT solve is ill-conditioned (cond S ≈ 1e7), so
+# a kernel that only computes the same quantities (an earlier version summed in another order, used
+# its own triangular solves and divided where the arrays multiply by 1/h) changes ∂f/∂θ by ≈ 1e-9
+# relative, enough to change the IK's path. This one repeats the array version operation for
+# operation: the Hessian sums in `MuscleHessians.weighted`'s order (numpy's bincount adds in the
+# order of the flattened blocks), every matrix product as the same BLAS call numpy makes (numba's
+# products call BLAS too; same routine, same transposition, same shapes), the Cholesky solves
+# through LAPACK's dpotrs as scipy calls it, and the same elementwise expressions. Whether this
+# gives the arrays' bits is checked at the first use in a process (`_kkt_kernel_agrees`): two BLAS
+# builds could differ, and then the array version is used.
+
+def _kkt_kernel(blocks, mcoords, n, x, nu, K, Z, Dfr, coords, fixed, db, dbound, A, h, AfH, Af, L, out):
+    """∂x/∂θ of the active system into out (nx, n) at the columns `coords`, as
+    `ProblemDerivatives.solve_kkt_numpy` computes it with a factor (cho, A_F H_F⁻¹, A_F) and the
+    multipliers ν given: muscle Hessian blocks (over `mcoords`, padded with n), the force
+    stiffness K = Σ F_p·∂J_p/∂θ and the contraction Z = Σ ν_a ∂J_p[:, a]/∂θ (k', 3, n) of the
+    points with pyramid columns (K, Z empty without them). False if dpotrs refused its arguments."""
+    nm, Dm = mcoords.shape
+    nc = coords.shape[0]
+    nx = x.shape[0]
+    nr = A.shape[0]
+    kp = Z.shape[0]
+    nfree = 0
+    for k in range(nx):
+        if not fixed[k]:
+            nfree += 1
+    nfix = nx - nfree
+    fidx = np.empty(nfree, np.int64)
+    xidx = np.empty(nfix, np.int64)
+    i_f = 0
+    i_x = 0
+    for k in range(nx):
+        if fixed[k]:
+            xidx[i_x] = k
+            i_x += 1
+        else:
+            fidx[i_f] = k
+            i_f += 1
+    # r2 = db − ∂A/∂θ·x − ∂x_X/∂θ A_Xᵀ (`dA_x`): Hv = Σ_i x_i ∂²L_i − K
+    Hv = np.zeros((n + 1, n + 1))
+    for i in range(nm):
+        xi = x[i]
+        for s in range(Dm):
+            a = mcoords[i, s]
+            for t in range(Dm):
+                Hv[a, mcoords[i, t]] += xi * blocks[i, s, t]
+    # numpy's `a[:, mask]` is Fortran-ordered, and the layout decides BLAS's transposition flags
+    dxX = np.empty((nfix, nc)).T
+    AX = np.empty((nfix, nr)).T
+    for q in range(nfix):
+        k = xidx[q]
+        for j in range(nc):
+            dxX[j, q] = dbound[j, k]
+        for e in range(nr):
+            AX[e, q] = A[e, k]
+    if nfix > 0:
+        G = np.dot(dxX, AX.T)
+    else:
+        G = np.zeros((nc, nr))
+    r2 = np.empty((nc, nr))
+    for j in range(nc):
+        c = coords[j]
+        for a in range(nr):
+            dax = 0.0
+            if a < n:
+                hv = Hv[a, c]
+                if kp > 0:
+                    hv = hv - K[a, c]
+                dax = -hv
+            r2[j, a] = (db[j, a] - dax) - G[j, a]
+    # r1 = −νᵀ∂A/∂θ on the free unknowns (`nu_dA`): muscles ∂²L_i ν (one matrix-vector product
+    # each, `MuscleHessians.apply`), pyramid columns −(Z D)
+    jof = np.full(n + 1, -1, np.int64)
+    for j in range(nc):
+        jof[coords[j]] = j
+    nup = np.zeros(n + 1)
+    for a in range(n):
+        nup[a] = nu[a]
+    r1 = np.zeros((nfree, nc)).T  # Fortran-ordered, as `nu_dA(ν)[:, free]`
+    vi = np.empty(Dm)
+    y = np.empty(Dm)
+    # the BLAS call numba's np.dot(blocks[k], vi) makes, without its allocation and checks
+    trans = np.array([116], np.int8)  # "t": blocks[k] is C-ordered
+    dD = np.array([Dm], np.int32)
+    inc = np.ones(1, np.int32)
+    one = np.ones(1)
+    zero = np.zeros(1)
+    for f in range(nfree):
+        k = fidx[f]
+        if k < nm:
+            for t in range(Dm):
+                vi[t] = nup[mcoords[k, t]]
+            _dgemv(trans.ctypes, dD.ctypes, dD.ctypes, one.ctypes, blocks[k].ctypes, dD.ctypes, vi.ctypes, inc.ctypes,
+                zero.ctypes, y.ctypes, inc.ctypes)
+            for s in range(Dm):
+                a = mcoords[k, s]
+                if a < n and jof[a] >= 0:
+                    r1[jof[a], f] = y[s]
+        elif k >= nm + 4 * kp:
+            for j in range(nc):
+                r1[j, f] = -0.0
+    if kp > 0:
+        Zc = np.empty((nc * kp, 3))
+        for j in range(nc):
+            c = coords[j]
+            for p in range(kp):
+                for e in range(3):
+                    Zc[j * kp + p, e] = Z[p, e, c]
+        P = np.dot(Zc, Dfr)  # (nc·k', 4)
+        for f in range(nfree):
+            k = fidx[f]
+            if nm <= k < nm + 4 * kp:
+                p = (k - nm) // 4
+                e = (k - nm) % 4
+                for j in range(nc):
+                    r1[j, f] = -P[j * kp + p, e]
+    # dν = S⁻¹ (r1 (A_F H_F⁻¹)ᵀ − r2)ᵀ: B holds its transpose, Fortran's (rows, nc) layout
+    T = np.dot(r1, AfH.T)
+    B = np.empty((nc, nr))
+    for j in range(nc):
+        for e in range(nr):
+            B[j, e] = T[j, e] - r2[j, e]
+    Lf = np.asfortranarray(L)
+    uplo = np.array([76], np.int8)  # "L"
+    dims = np.array([nr, nc], np.int32)
+    info = np.zeros(1, np.int32)
+    _dpotrs(uplo.ctypes, dims[0:].ctypes, dims[1:].ctypes, Lf.ctypes, dims[0:].ctypes, B.ctypes, dims[0:].ctypes,
+            info.ctypes)
+    if info[0] != 0:
+        return False
+    M = np.dot(B, Af)  # dνᵀ A_F
+    for f in range(nfree):
+        k = fidx[f]
+        hinv = 1.0 / h[k]
+        for j in range(nc):
+            out[k, coords[j]] = (r1[j, f] - M[j, f]) * hinv
+    for q in range(nfix):
+        k = xidx[q]
+        for j in range(nc):
+            out[k, coords[j]] = dxX[j, q]
+    return True
+
+
+def _contiguous(a: np.ndarray) -> bool:
+    return a.flags.c_contiguous or a.flags.f_contiguous
+
+
+def _kkt_kernel_agrees(compiled: np.ndarray, arrays: np.ndarray) -> bool:
+    """The first compiled ∂x/∂θ of a process against the array version, bit for bit."""
+    if np.array_equal(compiled, arrays):
+        return True
+    import warnings
+    d = float(np.abs(compiled - arrays).max() / max(np.abs(arrays).max(), 1e-300))
+    warnings.warn(f"the compiled ∂x/∂θ differs from the array version by {d:.1e} relative (the BLAS numba "
+                  "calls is not numpy's?): using the array version", RuntimeWarning, stacklevel=3)
+    return False
+
+
+_KKT_KERNEL_OK = None if numba is not None else False  # None: not checked yet in this process
+_EMPTY2 = np.zeros((0, 0))
+_EMPTY3 = np.zeros((0, 3, 0))
 if numba is not None:
+    # LAPACK's dpotrs (the routine scipy.linalg.lapack.dpotrs wraps) and BLAS's dgemv (the one
+    # numba's np.dot calls), linked by symbol name like numba's own BLAS calls, so that the
+    # kernel stays in numba's cache (a function pointer would be compiled in as a constant).
+    import llvmlite.binding
+    from numba.extending import get_cython_function_address
+    llvmlite.binding.add_symbol("muscleik_dpotrs", get_cython_function_address("scipy.linalg.cython_lapack", "dpotrs"))
+    llvmlite.binding.add_symbol("muscleik_dgemv", get_cython_function_address("scipy.linalg.cython_blas", "dgemv"))
+    _dpotrs = numba.types.ExternalFunction("muscleik_dpotrs", numba.types.void(*[numba.types.voidptr] * 8))
+    _dgemv = numba.types.ExternalFunction("muscleik_dgemv", numba.types.void(*[numba.types.voidptr] * 11))
     _cholesky = numba.njit(cache=True)(_cholesky)
     _cholesky_solve = numba.njit(cache=True)(_cholesky_solve)
     _active_set_kernel = numba.njit(cache=True)(_active_set_kernel)
+    _kkt_kernel = numba.njit(cache=True)(_kkt_kernel)
 
 
 class Statics:
@@ -1218,9 +1455,11 @@ class Statics:
         m = self.model
         if derivs is None:
             derivs = self.problem_derivatives(q, res, st, coords, step=step)
-        dx = derivs.solve_kkt()
-        out = np.zeros((dx.shape[0], m.n))
-        out[:, derivs.coords] = dx
+        out = derivs._solve_kkt_compiled(n=m.n)
+        if out is None:
+            dx = derivs.solve_kkt_numpy()
+            out = np.zeros((dx.shape[0], m.n))
+            out[:, derivs.coords] = dx
         nm = derivs.n_muscles
         if full:
             # Also ∂x/∂θ for every QP unknown (the contact pyramid weights β after the muscles).
