@@ -7,6 +7,7 @@ import inspect
 import time
 from dataclasses import dataclass, field, replace
 from enum import Enum
+from types import MappingProxyType
 from typing import Iterable
 
 import numpy as np
@@ -16,7 +17,7 @@ from muscleik.ik.config import (CONTACT_MET, CONVERGED_STEP, HALVINGS, HARD_TOL,
 from muscleik.ik.configuration import Configuration, StepContext
 from muscleik.ik.criteria import Criterion
 from muscleik.ik.limits import (Floor, GroundPushes, JointLimitsAndTrustRegion, LoadedHeelsStay, MuscleCapacity,
-                                PassiveFloor, SupportPolygon, com_outside, heel_points, joint_range)
+                                PassiveFloor, SupportPolygon, com_outside, floor_heights, heel_points, joint_range)
 from muscleik.ik.solver import LexicographicSolver, StepResult, StepStatus, solve_step
 from muscleik.ik.tasks import BodyPosition, HeelsDown, pose_tasks
 from muscleik.model import SIDES, Model, State
@@ -111,8 +112,10 @@ class IK:
         # Floor rows for the points not on the toes segments (whose pose is the FEET task);
         # `_checked` and the residuals look at every point.
         heels = np.array([model.m.body(c.body).name not in ("toes_r", "toes_l") for c in model.contacts], bool)
-        self._limits = (JointLimitsAndTrustRegion(self.lower, self.upper), Floor(heels))
-        self._floor_all = Floor()
+        floor = floor_heights(model, config)
+        floor.setflags(write=False)
+        self._limits = (JointLimitsAndTrustRegion(self.lower, self.upper), Floor(heels, floor))
+        self._floor_all = Floor(heights=floor)
         self._heel_points = heels
         self._heel_kind = heel_points(model)
         # The limits of a step hold no state (they read everything from the step's context):
@@ -144,6 +147,19 @@ class IK:
         """Bodies the state carries (the toes, the pelvis and any goal segments)."""
         return self.configuration.bodies
 
+    @property
+    def toes(self) -> MappingProxyType:
+        """The toes anchors, side -> (pos (3,), mat (3, 3)): the feet targets of a goal that
+        gives none for a side. Read-only; assign a new mapping to move them."""
+        return MappingProxyType(self._toes)
+
+    @toes.setter
+    def toes(self, toes) -> None:
+        self._toes = dict(toes)
+        # The feet tasks of a side the goal leaves out: the same at every step until the anchors move.
+        self._anchored_feet = {s: tuple(pose_tasks(f"toes_{s}", p, R, Level.FEET, f"toes_{s}"))
+                               for s, (p, R) in self._toes.items()}
+
     def reset(self, q: np.ndarray | None = None) -> None:
         """Back to the start posture (or `q`); the toes anchors are taken there."""
         self.configuration = Configuration(self.model, self.statics, self.config, self.q0 if q is None else q)
@@ -167,8 +183,11 @@ class IK:
             tasks += pose_tasks("pelvis", tasks[0].target, np.asarray(mat, float), Level.PELVIS, "pelvis")[1:]
         feet = goal.feet or {}
         for s in SIDES:
-            p, R = feet.get(s, self.toes[s])
-            tasks += pose_tasks(f"toes_{s}", p, R, Level.FEET, f"toes_{s}")
+            if s in feet:
+                p, R = feet[s]
+                tasks += pose_tasks(f"toes_{s}", p, R, Level.FEET, f"toes_{s}")
+            else:
+                tasks += self._anchored_feet[s]
         for body, (p, R) in (goal.segments or {}).items():
             tasks += pose_tasks(body, p, R, Level.SEGMENTS, body)
         return tasks

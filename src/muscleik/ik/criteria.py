@@ -52,14 +52,14 @@ def criterion_hessian(ctx: StepContext, criterion: str | None = None) -> np.ndar
         M = np.zeros((m.nv, m.nv))
         mujoco.mj_fullM(m, d, M)
         H = ctx.st.G.T @ M @ ctx.st.G
-        H = H + 1e-6 * np.trace(H) / n * np.eye(n)
+        H = H + 1e-6 * H.trace() / n * np.eye(n)
     else:
         df = ctx.dfdq
         if cfg.weight == "normalised":
             df = df / ctx.model.muscle.f0[:, None]
         H = df.T @ df
-        _add_to_diagonal(H, cfg.damping * max(CURVATURE_FLOOR, np.trace(H) / n))  # + damping·I
-    H /= max(CURVATURE_FLOOR, np.trace(H) / n)
+        _add_to_diagonal(H, cfg.damping * max(CURVATURE_FLOOR, H.trace() / n))  # + damping·I
+    H /= max(CURVATURE_FLOOR, H.trace() / n)
     return H
 
 

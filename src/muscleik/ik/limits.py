@@ -14,8 +14,13 @@ import numpy as np
 
 from muscleik.ik.config import FLOOR_SLACK, LOADED_FORCE, ZERO_WEIGHT, Level
 from muscleik.ik.configuration import Configuration, StepContext
-from muscleik.ik.rows import Rows
+from muscleik.ik.rows import Rows, unbounded
 from muscleik.model import GRAVITY, Model, State
+
+try:  # the compiled hull (a dependency); `_hull_vertices` as written is its fallback and reference
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
 
 
 def joint_range(model: Model, on: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -74,11 +79,11 @@ def heel_points(model: Model) -> np.ndarray:
     return np.array([c.kind == "heel" for c in model.contacts], bool)
 
 
-def _floor(ctx_model: Model, config) -> np.ndarray:
+def floor_heights(model: Model, config) -> np.ndarray:
     """Lowest allowed height (m) of every foot point: 0, or −pad for heels on a spring pad."""
-    floor = np.zeros(len(ctx_model.contacts))
+    floor = np.zeros(len(model.contacts))
     if config.heel_spring > 0:
-        floor[heel_points(ctx_model)] = -config.heel_pad
+        floor[heel_points(model)] = -config.heel_pad
     return floor
 
 
@@ -92,19 +97,24 @@ class Floor:
     """
 
     points: np.ndarray | None = None  # bool (k,)
+    # (k,) `floor_heights` of the IK's model and options, made once; None: from each step's context
+    heights: np.ndarray | None = None
     level: Level = Level.HARD
     name: str = "floor"
     unit: str = "m"
 
     def rows(self, ctx: StepContext) -> Rows:
         sel = slice(None) if self.points is None else self.points
-        z = ctx.st.contact_pos[sel, 2]
-        lo = -(np.maximum(z - _floor(ctx.model, ctx.config)[sel], 0.0) + FLOOR_SLACK)
-        return Rows(self.level, self.name, ctx.st.J_contact[sel, 2, :], lo, np.full(len(z), np.inf), "m")
+        st = ctx.st
+        z = st.contact_pos[sel, 2]
+        floor = floor_heights(ctx.model, ctx.config) if self.heights is None else self.heights
+        lo = -(np.maximum(z - floor[sel], 0.0) + FLOOR_SLACK)
+        return Rows(self.level, self.name, st.J_contact[sel, 2, :], lo, unbounded(len(z), np.inf), "m")
 
     def residual_at(self, conf: Configuration) -> float:
         z = conf.state.contact_pos[:, 2]
-        return float(max(0.0, (_floor(conf.model, conf.config) - z).max()))
+        floor = floor_heights(conf.model, conf.config) if self.heights is None else self.heights
+        return float(max(0.0, (floor - z).max()))
 
 
 @dataclass(frozen=True)
@@ -130,48 +140,101 @@ class LoadedHeelsStay:
         # the toes and balance tips the body forward onto them.
         z = ctx.st.contact_pos[loaded, 2]
         hold = 0.2 * ctx.config.contact_tol
-        return Rows(self.level, self.name, ctx.st.J_contact[loaded, 2, :], np.full(k, -np.inf),
+        return Rows(self.level, self.name, ctx.st.J_contact[loaded, 2, :], unbounded(k, -np.inf),
                     FLOOR_SLACK + np.minimum(0.0, hold - z), "m")
 
     def residual_at(self, conf: Configuration) -> float:
         return 0.0  # a condition on the step, not on a posture
 
 
-def support_edges(pts: np.ndarray) -> np.ndarray | None:
-    """(e, 3) edges [n_x, n_y, offset] of the convex hull of 2-D points (outward unit normal n,
-    n·p + offset ≤ 0 inside, counter-clockwise), or None when the points span no area (fewer
-    than three, or all on a line).
+def _hull_vertices(pts: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(h, 2) vertices of the convex hull of the points `pts[mask, :2]` ((k, ≥2), (k,) bool),
+    counter-clockwise from the one of lowest x (then y): Andrew's monotone chain on the points
+    sorted by (x, y), a turn that is not strictly to the left dropping its middle point (so
+    collinear and repeated points go, as Qhull merges them). Fewer than three vertices: the
+    points span no area.
 
-    Andrew's monotone chain, written out because the foot has about a dozen points: scipy's
-    Qhull (`ConvexHull`, the tests' oracle) spends longer setting up than the whole hull takes
-    here, once per IK step. Collinear and repeated points are dropped, as Qhull merges them."""
-    P = sorted(map(tuple, np.asarray(pts, float).tolist()))
+    Written out because the foot has about a dozen points: scipy's Qhull (`ConvexHull`, the
+    tests' oracle) spends longer setting up than the whole hull takes here, once per IK step.
+    Compiled with numba when it is installed (this function is then its own reference)."""
+    order = np.flatnonzero(mask)
+    k = len(order)
+    hull = np.empty((2 * k, 2))
+    if k == 0:
+        return hull
+    for i in range(1, k):  # insertion sort by (x, y): stable, and a dozen points
+        j = i
+        while j > 0:
+            a, b = order[j - 1], order[j]
+            if pts[b, 0] < pts[a, 0] or (pts[b, 0] == pts[a, 0] and pts[b, 1] < pts[a, 1]):
+                order[j - 1], order[j] = b, a
+                j -= 1
+            else:
+                break
+    h = 0
+    for upper in range(2):  # the lower chain left to right, then the upper one right to left
+        start = h
+        for t in range(k):
+            p = order[k - 1 - t] if upper else order[t]
+            x, y = pts[p, 0], pts[p, 1]
+            while h - start >= 2 and ((hull[h - 1, 0] - hull[h - 2, 0]) * (y - hull[h - 2, 1])
+                                      - (hull[h - 1, 1] - hull[h - 2, 1]) * (x - hull[h - 2, 0])) <= 0.0:
+                h -= 1
+            hull[h, 0] = x
+            hull[h, 1] = y
+            h += 1
+        h -= 1  # a chain's last point is the other chain's first
+    return hull[:h]
 
-    def chain(seq):
-        out: list = []
-        for x, y in seq:
-            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (y - out[-2][1])
-                                     - (out[-1][1] - out[-2][1]) * (x - out[-2][0])) <= 0.0:
-                out.pop()
-            out.append((x, y))
-        return out
 
-    V = chain(P)[:-1] + chain(reversed(P))[:-1]
+def _edge_normals(V: np.ndarray) -> np.ndarray:
+    """(h, 2) outward normals (not unit) of the edges V[i] → V[i+1] of a counter-clockwise polygon."""
+    h = V.shape[0]
+    N = np.empty((h, 2))
+    for i in range(h):
+        j = i + 1 if i + 1 < h else 0
+        N[i, 0] = V[j, 1] - V[i, 1]
+        N[i, 1] = V[i, 0] - V[j, 0]
+    return N
+
+
+def _edges(V: np.ndarray, N: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(h, 3) [n_x, n_y, offset] from the normals N and their lengths r (n = N / r)."""
+    h = V.shape[0]
+    out = np.empty((h, 3))
+    for i in range(h):
+        nx, ny = N[i, 0] / r[i], N[i, 1] / r[i]
+        out[i, 0] = nx
+        out[i, 1] = ny
+        out[i, 2] = -(nx * V[i, 0] + ny * V[i, 1])
+    return out
+
+
+if numba is not None:
+    _hull_vertices = numba.njit(cache=True)(_hull_vertices)
+    _edge_normals = numba.njit(cache=True)(_edge_normals)
+    _edges = numba.njit(cache=True)(_edges)
+
+
+def support_edges(pts: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray | None:
+    """(e, 3) edges [n_x, n_y, offset] of the convex hull of the 2-D points `pts[mask, :2]`
+    (all of them without a mask; outward unit normal n, n·p + offset ≤ 0 inside,
+    counter-clockwise), or None when the points span no area (fewer than three, or all on a
+    line). See `_hull_vertices`."""
+    pts = np.ascontiguousarray(pts, dtype=float)
+    V = _hull_vertices(pts, np.ones(len(pts), bool) if mask is None else np.ascontiguousarray(mask, dtype=bool))
     if len(V) < 3:
         return None
-    out = []
-    for (x0, y0), (x1, y1) in zip(V, V[1:] + V[:1]):
-        nx, ny = y1 - y0, x0 - x1
-        r = math.hypot(nx, ny)
-        nx, ny = nx / r, ny / r
-        out.append((nx, ny, -(nx * x0 + ny * y0)))
-    return np.array(out)
+    N = _edge_normals(V)
+    # The lengths by Python's own hypot (a compiled hypot may round differently).
+    r = np.fromiter(map(math.hypot, N[:, 0].tolist(), N[:, 1].tolist()), float, len(N))
+    return _edges(V, N, r)
 
 
 def com_outside(st: State, mask: np.ndarray) -> float:
     """How far (m) the COM's ground projection lies outside the hull of the points in `mask`
     (0 inside; 1 m when fewer than three points, or points all on a line, carry the body)."""
-    eq = support_edges(st.contact_pos[mask, :2]) if mask.sum() >= 3 else None
+    eq = support_edges(st.contact_pos, mask)
     if eq is None:
         return 1.0
     return max(0.0, float((eq[:, :2] @ st.com[:2] + eq[:, 2]).max()))
@@ -180,7 +243,7 @@ def com_outside(st: State, mask: np.ndarray) -> float:
 def _depth_inside(st: State, mask: np.ndarray) -> float:
     """How far (m) the COM's ground projection lies inside the hull of the points in `mask`
     (negative outside; −1 m with fewer than three points)."""
-    eq = support_edges(st.contact_pos[mask, :2]) if mask.sum() >= 3 else None
+    eq = support_edges(st.contact_pos, mask)
     if eq is None:
         return -1.0
     return -float((eq[:, :2] @ st.com[:2] + eq[:, 2]).max())
@@ -197,9 +260,8 @@ class SupportPolygon:
     unit: str = "m"
 
     def rows(self, ctx: StepContext) -> Rows:
-        st, mask = ctx.st, ctx.mask
-        pts = st.contact_pos[mask, :2]
-        eq = support_edges(pts) if len(pts) >= 3 else None
+        st = ctx.st
+        eq = support_edges(st.contact_pos, ctx.mask)
         if eq is None:
             return Rows.empty(self.level, self.name, ctx.model.n, "m")
         nrm, off = eq[:, :2], eq[:, 2]  # n·p + off ≤ 0 inside
@@ -210,7 +272,7 @@ class SupportPolygon:
         # level has priority over the pelvis). Forbidding the heel to leave until the COM is over
         # the other contacts was tried: in the squat the pelvis target then pins the COM behind
         # the toes, one heel stays down at its ankle limit and the squat stalls.
-        return Rows(self.level, self.name, G, np.full(len(hi), -np.inf), hi, "m")
+        return Rows(self.level, self.name, G, unbounded(len(hi), -np.inf), hi, "m")
 
     def residual_at(self, conf: Configuration) -> float:
         return com_outside(conf.state, conf.contact_mask)
@@ -244,7 +306,7 @@ class MuscleCapacity:
         G = _force_rows(ctx.dfdq, st.df_max_dL, st.B, up)
         hi = st.f_max - f
         np.maximum(hi, 0.0, out=hi)
-        return Rows(self.level, self.name, G, np.full(len(up), -np.inf), hi.take(up), "N",
+        return Rows(self.level, self.name, G, unbounded(len(up), -np.inf), hi.take(up), "N",
                     scale=1.0 / ctx.model.muscle.f0.take(up))
 
     def residual_at(self, conf: Configuration) -> float:
@@ -270,7 +332,7 @@ class PassiveFloor:
         G = _force_rows(ctx.dfdq, st.df_min_dL, st.B, free)
         lo = f - st.f_min
         np.negative(np.maximum(lo, 0.0, out=lo), out=lo)
-        return Rows(self.level, self.name, G, lo.take(free), np.full(len(free), np.inf), "N",
+        return Rows(self.level, self.name, G, lo.take(free), unbounded(len(free), np.inf), "N",
                     scale=1.0 / ctx.model.muscle.f0.take(free))
 
     def residual_at(self, conf: Configuration) -> float:
@@ -300,7 +362,7 @@ class GroundPushes:
         dbeta = ctx.dxdq[nm:nm + nb]
         free = beta > ZERO_WEIGHT  # a weight at zero moves with its bound (0): its row is 0·Δθ ≥ 0
         lo = -beta[free]
-        return Rows(self.level, self.name, dbeta[free], lo, np.full(len(lo), np.inf), "N",
+        return Rows(self.level, self.name, dbeta[free], lo, unbounded(len(lo), np.inf), "N",
                     scale=1.0 / (ctx.st.total_mass * GRAVITY))
 
     def residual_at(self, conf: Configuration) -> float:

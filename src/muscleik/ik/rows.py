@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -52,6 +53,16 @@ class Rows:
             return 0.0
         v = self.violation(dtheta)
         return math.sqrt(v @ v)  # np.linalg.norm's own formula for a vector, without its overhead
+
+
+@functools.lru_cache(maxsize=None)
+def unbounded(k: int, side: float) -> np.ndarray:
+    """(k,) read-only array of `side` (±inf): the open side of one-sided rows. A dozen row sets
+    are made at every IK step and most have one; made once per length, a read-only array
+    cannot be changed by the solver or a caller."""
+    out = np.full(k, side)
+    out.setflags(write=False)
+    return out
 
 
 def clip_norm(e: np.ndarray, limit: float) -> np.ndarray:

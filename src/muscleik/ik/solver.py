@@ -96,18 +96,24 @@ class StackedQP:
 def stack(H: np.ndarray, f: np.ndarray, rows: Sequence[Rows]) -> StackedQP:
     n = H.shape[0]
     top = min((r.level for r in rows), default=Level.HARD)
-    lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+    simple = []
     general = []  # (level, rows, row count) of the non-simple, non-empty row sets
     for r in rows:
         if r.simple:
             if r.level != top:
                 raise ValueError(f"{r.name}: simple bounds must sit in the highest level")
-            np.maximum(lo, r.lo, out=lo)
-            np.minimum(hi, r.hi, out=hi)
+            simple.append(r)
         else:
             k = len(r.lo)
             if k:
                 general.append((r.level, r, k))
+    if len(simple) == 1:  # the usual case: one set, taken as it is (the intersection with ±inf would copy it)
+        lo, hi = simple[0].lo, simple[0].hi
+    else:
+        lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+        for r in simple:
+            np.maximum(lo, r.lo, out=lo)
+            np.minimum(hi, r.hi, out=hi)
     general.sort(key=lambda g: g[0])  # stable: the objects' order within a level
     As, bls, bus = [], [lo], [hi]
     ends, levels = [], []
@@ -118,10 +124,15 @@ def stack(H: np.ndarray, f: np.ndarray, rows: Sequence[Rows]) -> StackedQP:
                 ends.append(count)
             levels.append(level)
         s = r.scale
-        if isinstance(s, (int, float)) and s == 1.0:  # most rows: no product at all
-            As.append(r.G)
-            bls.append(r.lo)
-            bus.append(r.hi)
+        if isinstance(s, (int, float)):
+            if s == 1.0:  # most rows: no product at all
+                As.append(r.G)
+                bls.append(r.lo)
+                bus.append(r.hi)
+            else:
+                As.append(r.G * s)
+                bls.append(r.lo * s)
+                bus.append(r.hi * s)
         else:
             s = np.asarray(s, float)
             As.append(r.G * (s[:, None] if s.ndim else s))

@@ -8,7 +8,7 @@ still to go on the nonlinear model, in the task's unit.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -41,16 +41,19 @@ class BodyPosition:
     name: str
     axes: tuple[int, ...] = (0, 1, 2)
     unit: str = "m"
+    # The axes with a finite target, found once (a feet task lives as long as its anchors).
+    _free: list[int] | None = field(init=False, repr=False, compare=False)
 
-    def _axes(self) -> list[int]:
-        return [a for a in self.axes if math.isfinite(self.target[a])]
+    def __post_init__(self):
+        free = [a for a in self.axes if math.isfinite(self.target[a])]
+        object.__setattr__(self, "_free", None if free == [0, 1, 2] else free)  # None: every axis, by slices
 
     def rows(self, ctx: StepContext) -> Rows:
-        axes = self._axes()
+        axes = self._free
         st = ctx.st
         d = self.target - st.body_pos[self.body]
         J = st.J_body[self.body]
-        if axes == [0, 1, 2]:  # every axis (the common case): slices, no fancy indexing
+        if axes is None:  # every axis (the common case): slices, no fancy indexing
             e, G = clip_norm(d, ctx.config.max_pelvis_step), J[:3]
         else:
             e, G = clip_norm(d[axes], ctx.config.max_pelvis_step), J[axes]
@@ -61,10 +64,12 @@ class BodyPosition:
         return self.error(conf.state)
 
     def error(self, st: State) -> float:
-        axes = self._axes()
-        if not axes:
+        axes = self._free
+        if axes is not None and not axes:
             return 0.0
-        d = (self.target - st.body_pos[self.body])[axes]
+        d = self.target - st.body_pos[self.body]
+        if axes is not None:
+            d = d[axes]
         return math.sqrt(d @ d)
 
 
