@@ -577,17 +577,26 @@ def test_stack_scales_and_orders_rows_as_written_out_row_by_row():
                                                    simple=True)])
 
 
-def test_rows_constructor_takes_every_field_in_order():
-    # Rows sets its fields in one call (its own __init__): a field added to the class must be
-    # added there too, in the same order and with the same default.
+@pytest.mark.parametrize("cls", ["Rows", "StackedQP"])
+def test_rows_constructor_takes_every_field_in_order(cls):
+    # Rows and StackedQP set their fields in one call (their own __init__): a field added to the
+    # class must be added there too, in the same order and with the same default.
     import dataclasses
     import inspect
 
-    params = list(inspect.signature(Rows.__init__).parameters.values())[1:]
-    fields = dataclasses.fields(Rows)
+    from muscleik.ik import StackedQP
+
+    cls = {"Rows": Rows, "StackedQP": StackedQP}[cls]
+    params = list(inspect.signature(cls.__init__).parameters.values())[1:]
+    fields = dataclasses.fields(cls)
     assert [p.name for p in params] == [f.name for f in fields]
     assert [p.default for p in params] == [inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default
                                            for f in fields]
+    values = [object() for _ in fields]
+    made = cls(*values)
+    assert all(getattr(made, f.name) is v for f, v in zip(fields, values))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        made.level = None
     r = Rows(Level.FEET, "x", np.eye(2), np.zeros(2), np.ones(2), "m", 0.5, True)
     assert (r.level, r.name, r.unit, r.scale, r.simple) == (Level.FEET, "x", "m", 0.5, True)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -708,3 +717,24 @@ def test_support_polygon_edges_match_qhull_and_the_compiled_hull_its_reference(m
     line = np.column_stack([np.linspace(0, 1, 5), np.linspace(0, 2, 5)])
     assert L.support_edges(line) is None and L.support_edges(square[:2]) is None
     assert L.support_edges(square, np.arange(len(square)) < 2) is None
+
+
+def test_assigned_toes_anchors_are_the_feet_targets_and_cannot_be_changed_in_place(model):
+    # The feet tasks of the anchors are made when the anchors are set: a step with anchors
+    # assigned must be the step with those anchors given as the goal's feet, and the anchors
+    # cannot be changed behind the IK's back.
+    moved = IK(model, IKConfig())
+    given = IK(model, IKConfig())
+    anchors = {s: (p + np.array([0.004, 0.0, 0.0]), R) for s, (p, R) in moved.toes.items()}
+    moved.toes = anchors
+    target = moved.pelvis0 + np.array([0.0, 0.0, -0.01])
+    q1, sr1, _ = moved.step(target)
+    q2, sr2, _ = given.step(Goal(target, feet=anchors))
+    np.testing.assert_array_equal(q1, q2)
+    np.testing.assert_array_equal(sr1.dtheta, sr2.dtheta)
+    q0, _, _ = given.step(target)  # without them: another step (the anchors matter)
+    assert not np.array_equal(q0, q1)
+    with pytest.raises(TypeError):
+        moved.toes["r"] = anchors["r"]
+    with pytest.raises(ValueError):
+        moved.toes["r"][0][0] += 0.01

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import math
 import time
 from dataclasses import dataclass, field, replace
 from enum import Enum
@@ -41,13 +42,17 @@ class Goal:
     def is_valid(self) -> bool:
         """False for NaN/inf anywhere but free pelvis axes (and for an all-free pelvis)."""
         p = np.asarray(self.pelvis, float)
+        if p.shape != (3,):
+            return False
+        v = p.tolist()  # three floats: checked without numpy's per-call overhead (at every IK step)
+        if any(map(math.isinf, v)) or all(map(math.isnan, v)):
+            return False
         arrays = [] if self.pelvis_mat is None else [np.asarray(self.pelvis_mat, float)]
         for pos, mat in list((self.feet or {}).values()) + list((self.segments or {}).values()):
             arrays += [np.asarray(pos, float)] + ([] if mat is None else [np.asarray(mat, float)])
         if self.demand is not None:
             arrays.append(np.asarray(self.demand, float))
-        return (p.shape == (3,) and not np.isinf(p).any() and not np.isnan(p).all()
-                and all(np.isfinite(a).all() for a in arrays))
+        return all(np.isfinite(a).all() for a in arrays)
 
 
 class Outcome(Enum):
@@ -155,7 +160,7 @@ class IK:
 
     @toes.setter
     def toes(self, toes) -> None:
-        self._toes = dict(toes)
+        self._toes = {s: (_read_only(p), None if R is None else _read_only(R)) for s, (p, R) in dict(toes).items()}
         # The feet tasks of a side the goal leaves out: the same at every step until the anchors move.
         self._anchored_feet = {s: tuple(pose_tasks(f"toes_{s}", p, R, Level.FEET, f"toes_{s}"))
                                for s, (p, R) in self._toes.items()}
@@ -298,7 +303,7 @@ class IK:
         floor = self._floor_all
 
         def violation(st: State) -> float:
-            return max([t.error(st) for t in feet] + [floor.residual_at(_StateOnly(self.model, self.config, st))])
+            return max([t.error(st) for t in feet] + [floor.below(st)])
 
         before = None
         d = sr.dtheta
@@ -429,8 +434,7 @@ class IK:
         return out
 
 
-class _StateOnly:
-    """The few attributes a limit's `residual_at` reads, for a state not yet taken."""
-
-    def __init__(self, model, config, st):
-        self.model, self.config, self.state = model, config, st
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, float)
+    a.setflags(write=False)
+    return a

@@ -61,10 +61,11 @@ class JointLimitsAndTrustRegion:
         lo, hi = np.empty(model.n), np.empty(model.n)
         lo[:nr], hi[:nr] = -step, step
         qj = ctx.q[model.nq_root:]
-        np.subtract(self.lower[nr:], qj, out=lo[nr:])
-        np.subtract(self.upper[nr:], qj, out=hi[nr:])
-        np.minimum(np.maximum(lo[nr:], -step, out=lo[nr:]), 0.0, out=lo[nr:])
-        np.maximum(np.minimum(hi[nr:], step, out=hi[nr:]), 0.0, out=hi[nr:])
+        lj, hj = lo[nr:], hi[nr:]
+        np.subtract(self.lower[nr:], qj, out=lj)
+        np.subtract(self.upper[nr:], qj, out=hj)
+        np.minimum(np.maximum(lj, -step, out=lj), 0.0, out=lj)
+        np.maximum(np.minimum(hj, step, out=hj), 0.0, out=hj)
         return Rows(self.level, self.name, _identity(model.n), lo, hi, "rad", simple=True)
 
     def residual_at(self, conf: Configuration) -> float:
@@ -106,15 +107,19 @@ class Floor:
     def rows(self, ctx: StepContext) -> Rows:
         sel = slice(None) if self.points is None else self.points
         st = ctx.st
-        z = st.contact_pos[sel, 2]
+        z = st.contact_pos[:, 2][sel]
         floor = floor_heights(ctx.model, ctx.config) if self.heights is None else self.heights
         lo = -(np.maximum(z - floor[sel], 0.0) + FLOOR_SLACK)
         return Rows(self.level, self.name, st.J_contact[sel, 2, :], lo, unbounded(len(z), np.inf), "m")
 
     def residual_at(self, conf: Configuration) -> float:
-        z = conf.state.contact_pos[:, 2]
-        floor = floor_heights(conf.model, conf.config) if self.heights is None else self.heights
-        return float(max(0.0, (floor - z).max()))
+        if self.heights is None:
+            return float(max(0.0, (floor_heights(conf.model, conf.config) - conf.state.contact_pos[:, 2]).max()))
+        return self.below(conf.state)
+
+    def below(self, st: State) -> float:
+        """How far (m) the lowest point is below its floor at a state (0 when none is); needs `heights`."""
+        return float(max(0.0, (self.heights - st.contact_pos[:, 2]).max()))
 
 
 @dataclass(frozen=True)
@@ -133,14 +138,14 @@ class LoadedHeelsStay:
         if ctx.statics is None or not ctx.statics.feasible:
             return Rows.empty(self.level, self.name, n, "m")
         loaded = self.heels & (ctx.statics.contact_forces[:, 2] > LOADED_FORCE)
-        k = int(loaded.sum())
         # No higher than now, and back down to a fifth of the contact band when it has climbed above
         # that: held only at "no higher", a heel climbs by the steps' curvature (≈ 1 mm per
         # 0.1 rad step near standing) until it leaves the band, the support polygon shrinks to
         # the toes and balance tips the body forward onto them.
-        z = ctx.st.contact_pos[loaded, 2]
+        st = ctx.st
+        z = st.contact_pos[:, 2][loaded]
         hold = 0.2 * ctx.config.contact_tol
-        return Rows(self.level, self.name, ctx.st.J_contact[loaded, 2, :], unbounded(k, -np.inf),
+        return Rows(self.level, self.name, st.J_contact[loaded, 2, :], unbounded(len(z), -np.inf),
                     FLOOR_SLACK + np.minimum(0.0, hold - z), "m")
 
     def residual_at(self, conf: Configuration) -> float:
@@ -278,12 +283,12 @@ class SupportPolygon:
         return com_outside(conf.state, conf.contact_mask)
 
 
-def _force_rows(dfdq: np.ndarray, dbound_dL: np.ndarray, B: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """∂(f − f_bound)/∂θ of the muscles `rows` (indices): the bound moves with the muscle's
-    length, ∂f_bound/∂θ = (∂f_bound/∂L)(∂L/∂θ) = −(∂f_bound/∂L) Bᵀ."""
+def _force_rows(dfdq: np.ndarray, dbound_dL: np.ndarray, B: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+    """∂(f − f_bound)/∂θ of the muscles `rows` (indices; None: all): the bound moves with the
+    muscle's length, ∂f_bound/∂θ = (∂f_bound/∂L)(∂L/∂θ) = −(∂f_bound/∂L) Bᵀ."""
     G = np.multiply(dbound_dL[:, None], B.T)
     G += dfdq
-    return G.take(rows, axis=0)
+    return G if rows is None else G.take(rows, axis=0)
 
 
 @dataclass(frozen=True)
@@ -302,10 +307,13 @@ class MuscleCapacity:
         st, f, res = ctx.st, ctx.statics.forces, ctx.statics
         # A muscle held at its bound moves with that bound (its ∂f/∂θ is the bound's, by the
         # active-set sensitivity): its row would be 0·Δθ ≤ 0 up to rounding, so it is left out.
-        up = np.flatnonzero(~res.active_upper)
-        G = _force_rows(ctx.dfdq, st.df_max_dL, st.B, up)
         hi = st.f_max - f
         np.maximum(hi, 0.0, out=hi)
+        if not res.active_upper.any():  # most steps: every muscle has a row, none to pick out
+            return Rows(self.level, self.name, _force_rows(ctx.dfdq, st.df_max_dL, st.B, None),
+                        unbounded(len(hi), -np.inf), hi, "N", scale=1.0 / ctx.model.muscle.f0)
+        up = np.flatnonzero(~res.active_upper)
+        G = _force_rows(ctx.dfdq, st.df_max_dL, st.B, up)
         return Rows(self.level, self.name, G, unbounded(len(up), -np.inf), hi.take(up), "N",
                     scale=1.0 / ctx.model.muscle.f0.take(up))
 
@@ -354,10 +362,10 @@ class GroundPushes:
         if ctx.dxdq is None or ctx.statics is None or ctx.statics.ground != "contact":
             return Rows.empty(self.level, self.name, ctx.model.n, "N")
         nm = len(ctx.model.muscle_names)
-        pts = ctx.statics.contact_mask.copy()
+        pts = ctx.statics.contact_mask
         if ctx.config.heel_spring > 0:  # spring heels are not force unknowns
-            pts &= ~self.heels
-        nb = 4 * int(pts.sum())  # the pyramid weights follow the muscles; any other unknowns after them
+            pts = pts & ~self.heels
+        nb = 4 * np.count_nonzero(pts)  # the pyramid weights follow the muscles; any other unknowns after them
         beta = ctx.statics.x[nm:nm + nb]
         dbeta = ctx.dxdq[nm:nm + nb]
         free = beta > ZERO_WEIGHT  # a weight at zero moves with its bound (0): its row is 0·Δθ ≥ 0

@@ -16,6 +16,7 @@ are skipped; the stacker never looks at what produced the rows.
 
 from __future__ import annotations
 
+import operator
 import time
 from dataclasses import dataclass
 from enum import Enum
@@ -78,7 +79,7 @@ class StepResult:
         return max((r.residual(self.dtheta) for r in self.rows if r.level == level and len(r)), default=0.0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class StackedQP:
     """min ½xᵀHx + fᵀx, lo ≤ x ≤ hi, bl ≤ A x ≤ bu, rows grouped by level (daqp's layout)."""
 
@@ -92,10 +93,20 @@ class StackedQP:
     levels: tuple[Level, ...]
     rows: tuple[Rows, ...]  # the non-simple rows, in stacking order
 
+    def __init__(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, bu: np.ndarray, bl: np.ndarray,
+                 sense: np.ndarray, break_points: np.ndarray, levels: tuple[Level, ...], rows: tuple[Rows, ...]):
+        # The fields above in one call, as `Rows` does (one is made at every IK step).
+        self.__dict__.update(H=H, f=f, A=A, bu=bu, bl=bl, sense=sense, break_points=break_points, levels=levels,
+                             rows=rows)
+
+
+_FIRST = operator.itemgetter(0)
+_LEVEL = operator.attrgetter("level")
+
 
 def stack(H: np.ndarray, f: np.ndarray, rows: Sequence[Rows]) -> StackedQP:
     n = H.shape[0]
-    top = min((r.level for r in rows), default=Level.HARD)
+    top = min(map(_LEVEL, rows), default=Level.HARD)
     simple = []
     general = []  # (level, rows, row count) of the non-simple, non-empty row sets
     for r in rows:
@@ -114,7 +125,7 @@ def stack(H: np.ndarray, f: np.ndarray, rows: Sequence[Rows]) -> StackedQP:
         for r in simple:
             np.maximum(lo, r.lo, out=lo)
             np.minimum(hi, r.hi, out=hi)
-    general.sort(key=lambda g: g[0])  # stable: the objects' order within a level
+    general.sort(key=_FIRST)  # stable: the objects' order within a level
     As, bls, bus = [], [lo], [hi]
     ends, levels = [], []
     count = n
@@ -394,5 +405,5 @@ def solve_step(ctx: StepContext, objects: Sequence, criterion, solver: "Lexicogr
     if x is None:
         return StepResult(np.zeros(n), StepStatus.SOLVER_FAILED, tuple(rows), ms, levels=qp.levels, qps=nqp)
     # The simple bounds hold exactly (daqp keeps them hard up to rounding): clip the rounding.
-    x = np.clip(x, qp.bl[:n], qp.bu[:n])
+    x = np.minimum(np.maximum(x, qp.bl[:n]), qp.bu[:n])  # np.clip's values (x is finite), without its overhead
     return StepResult(x, StepStatus.TAKEN, tuple(rows), ms, levels=qp.levels, qps=nqp)

@@ -19,10 +19,17 @@ from muscleik.ik.rows import Rows, clip_norm
 from muscleik.model import State
 
 
-def rotation_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """World-frame rotation vector ω (rad) with exp(ω) R = R_target."""
-    qt, qc, qe = np.empty(4), np.empty(4), np.empty(4)
-    mujoco.mju_mat2Quat(qt, np.asarray(R_target, float).ravel())
+def _quat(R: np.ndarray) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.asarray(R, float).ravel())
+    return q
+
+
+def rotation_error(R_target: np.ndarray, R: np.ndarray, q_target: np.ndarray | None = None) -> np.ndarray:
+    """World-frame rotation vector ω (rad) with exp(ω) R = R_target (`q_target`: R_target's
+    quaternion, when known)."""
+    qt = _quat(R_target) if q_target is None else q_target
+    qc, qe = np.empty(4), np.empty(4)
     mujoco.mju_mat2Quat(qc, np.asarray(R, float).ravel())
     mujoco.mju_negQuat(qc, qc)  # element-wise: in place is safe
     mujoco.mju_mulQuat(qe, qt, qc)
@@ -82,10 +89,14 @@ class BodyOrientation:
     level: Level
     name: str
     unit: str = "rad"
+    _q: np.ndarray = field(init=False, repr=False, compare=False)  # the target's quaternion, found once
+
+    def __post_init__(self):
+        object.__setattr__(self, "_q", _quat(self.target))
 
     def rows(self, ctx: StepContext) -> Rows:
         st = ctx.st
-        e = clip_norm(rotation_error(self.target, st.body_mat[self.body]), ctx.config.max_joint_step)
+        e = clip_norm(rotation_error(self.target, st.body_mat[self.body], self._q), ctx.config.max_joint_step)
         return Rows(self.level, self.name, st.J_body[self.body][3:], e, e, "rad")
 
     def residual_at(self, conf) -> float:
@@ -93,7 +104,7 @@ class BodyOrientation:
         return self.error(conf.state)
 
     def error(self, st: State) -> float:
-        w = rotation_error(self.target, st.body_mat[self.body])
+        w = rotation_error(self.target, st.body_mat[self.body], self._q)
         return math.sqrt(w @ w)
 
 
