@@ -468,3 +468,47 @@ def test_a_compiled_kkt_solve_that_differs_from_the_arrays_is_not_used(model, sq
     assert S._KKT_KERNEL_OK is False
     assert d._solve_kkt_compiled(n=model.n) is None
     assert np.array_equal(f, s.sensitivity(squat, r, st, derivs=d)) and np.array_equal(f[:, d.coords], d.solve_kkt_numpy()[: len(r.forces)])
+
+
+@pytest.mark.parametrize("solve_kw,least", [({}, 15), ({"residual_weight": 5.0}, 8)])
+def test_what_the_warm_kernel_reports_is_the_array_code_of_its_solution(model, solve_kw, least):
+    """A warm solve accepted by the compiled kernel reports residual, cost, multipliers, active
+    bounds, warm sense and contact forces from inside the kernel: each equals, bit for bit, what
+    the array code computes from the same solution (the path taken by solves the kernel does not
+    accept)."""
+    from muscleik import statics as S
+
+    s = Statics(model)
+    accepted = 0
+    for k, q in enumerate(_squat_path(model, 30, 0.14)):
+        st = model.evaluate(q)
+        kw = dict(solve_kw)
+        if kw:
+            kw["demand"] = np.linspace(-3.0, 3.0, model.n) * k / 30
+        r = s.solve(st, **kw)
+        if s.active_set_corrections < 0:
+            continue
+        accepted += 1
+        rw = s._residual_weights(kw.get("residual_weight"))
+        A, b, lower, upper, _, nm = s.problem(st, r.contact_mask, kw.get("demand"), rw)
+        nx, ne = A.shape[1], A.shape[0]
+        h, x, kkt = s._hessian(nx, nm, rw), r.x, r.kkt
+        assert r.residual == float(np.abs(A @ x - b).max())
+        assert r.cost == float(0.5 * (h @ (x * x)))
+        at_lo = kkt.fixed & (x == lower)
+        at_up = kkt.fixed & ~at_lo
+        assert np.array_equal(r.active_lower, at_lo[:nm]) and np.array_equal(r.active_upper, at_up[:nm])
+        sense = np.zeros(nx + ne, np.int32)
+        sense[nx:] = S._EQ
+        sense[:nx] = np.where(at_lo, S._ACTIVE | S._LOWER, np.where(at_up, S._ACTIVE, 0))
+        assert np.array_equal(r.sense, sense)
+        nu = r.multipliers[nx:]
+        lam = np.zeros(nx + ne)
+        lam[:nx][kkt.fixed] = -(h * x + A.T @ nu)[kkt.fixed]
+        lam[nx:] = nu
+        assert np.array_equal(r.multipliers, lam)
+        cf = np.zeros((len(model.contacts), 3))
+        nr = model.n_root if rw else 0
+        cf[r.contact_mask] = x[nm:nx - nr].reshape(-1, 4) @ s.D.T
+        assert np.array_equal(r.contact_forces, cf)
+    assert accepted >= least, accepted

@@ -61,6 +61,17 @@ _ACTIVE, _LOWER = 1, 2
 _DAQP_INFEASIBLE, _DAQP_ITERLIMIT = -1, -4  # daqp's exit flags: no feasible point, stopped at its iteration limit
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
+_NO_ROWS = np.zeros(0, bool)  # no active inequality rows
+_NO_ROWS.setflags(write=False)
+
+
+def _columns(coords):
+    """Coordinate indices as an index: a slice when they are contiguous (numpy copies nothing
+    then), else the list."""
+    c = coords
+    if len(c) and c[-1] - c[0] + 1 == len(c) and all(b - a == 1 for a, b in zip(c, c[1:])):
+        return slice(c[0], c[-1] + 1)
+    return c
 
 
 class StaticsError(RuntimeError):
@@ -172,15 +183,16 @@ class ProblemDerivatives:
     factor: ActiveSetSolution | None = None  # the statics' KKT factorisation, when it is this system's
     _contact_dJ: np.ndarray | None = field(default=None, repr=False)
     _coords_arr: tuple | None = field(default=None, repr=False)
+    _cols: tuple | None = field(default=None, repr=False)
 
     @property
     def columns(self):
         """`coords` as an index: a slice when they are contiguous (numpy copies nothing then),
         else the list."""
-        c = self.coords
-        if len(c) and c[-1] - c[0] + 1 == len(c) and all(b - a == 1 for a, b in zip(c, c[1:])):
-            return slice(c[0], c[-1] + 1)
-        return c
+        c = self._cols
+        if c is None or c[0] is not self.coords:
+            c = self._cols = (self.coords, _columns(self.coords))
+        return c[1]
 
     @property
     def length_hessian(self) -> np.ndarray:
@@ -493,6 +505,40 @@ def _active_set_kernel(A, b, lower, upper, h, fixed0, at_lo0, tol, corrections):
     return -1, x, nu, fixed, g, L, AfH, Af
 
 
+def _warm_kernel(A, b, lower, upper, h, sense, nx, tol, corrections, D, nm, kp):
+    """`_active_set_kernel` from the warm sense (daqp's codes) and, when it finds the optimum,
+    what `Statics.solve` reports of it, computed as solve's array code does: (corrections used
+    or −1; x; λ in daqp's layout; the fixed set; at the lower / upper bound; the new warm sense;
+    the Cholesky factor; A_F H_F⁻¹; A_F; max |A x − b|; the cost ½ Σ h x²; the point forces
+    β D^T of the kp points with pyramid columns after the nm muscles)."""
+    fixed0 = np.empty(nx, np.bool_)
+    lo0 = np.empty(nx, np.bool_)
+    for k in range(nx):
+        fixed0[k] = (sense[k] & 1) != 0  # _ACTIVE
+        lo0[k] = fixed0[k] and (sense[k] & 2) != 0  # _LOWER
+    changes, x, nu, fixed, g, L, AfH, Af = _active_set_kernel(A, b, lower, upper, h, fixed0, lo0, tol, corrections)
+    ns = sense.shape[0]
+    ne = A.shape[0]
+    at_lo = np.zeros(nx, np.bool_)
+    at_up = np.zeros(nx, np.bool_)
+    lam = np.zeros(ns)
+    new_sense = sense.copy()
+    if changes < 0:
+        return changes, x, lam, fixed, at_lo, at_up, new_sense, L, AfH, Af, 0.0, 0.0, np.zeros((kp, 3))
+    for k in range(nx):
+        if fixed[k]:
+            lam[k] = -g[k]
+            at_lo[k] = x[k] == lower[k]
+            at_up[k] = not at_lo[k]
+        new_sense[k] = 3 if at_lo[k] else (1 if at_up[k] else 0)  # _ACTIVE | _LOWER, _ACTIVE, free
+    for e in range(ne):
+        lam[nx + e] = nu[e]
+    residual = np.max(np.abs(np.dot(A, x) - b))
+    cost = 0.5 * np.dot(h, x * x)
+    F = np.dot(x[nm:nm + 4 * kp].reshape((kp, 4)), D.T)
+    return changes, x, lam, fixed, at_lo, at_up, new_sense, L, AfH, Af, residual, cost, F
+
+
 # ---------------------------------------------------------------------- compiled ∂x/∂θ
 # Why by hand: `ProblemDerivatives.solve_kkt_numpy` is ≈ 40 small array operations (the Hessian
 # contractions, their scatter into the coordinates' columns, the fixed/free splits), each ≈ 1 µs of
@@ -670,6 +716,7 @@ if numba is not None:
     _cholesky = numba.njit(cache=True)(_cholesky)
     _cholesky_solve = numba.njit(cache=True)(_cholesky_solve)
     _active_set_kernel = numba.njit(cache=True)(_active_set_kernel)
+    _warm_kernel = numba.njit(cache=True)(_warm_kernel)
     _kkt_kernel = numba.njit(cache=True)(_kkt_kernel)
 
 
@@ -706,6 +753,10 @@ class Statics:
         self._daqp_stale: dict = {}  # (unknowns, rows) -> workspace failures in a row that a fresh solve rescued
         self._daqp_workspace_failed = None
         self.active_set_corrections = -1  # corrections the last solve's active-set kernel made (−1: not solved by it)
+        self._bounds_cache: dict = {}  # pyramid weights -> their (lower, upper) bounds
+        self._no_ineq: dict = {}  # unknowns -> (C, d) without rows
+        self._all_rows = np.arange(model.n)
+        self._all_rows.setflags(write=False)
         self._setup_branches()
 
     # ------------------------------------------------------------------ problem data
@@ -780,14 +831,14 @@ class Statics:
             idx = np.flatnonzero(mask)
             # Columns of point i: J_iᵀ D (its four pyramid edges), all points at once.
             Jc = (st.J_contact[idx].transpose(2, 0, 1) @ self.D).reshape(m.n, 4 * idx.size)
-            A = np.hstack([st.B, Jc])
+            A = np.concatenate((st.B, Jc), axis=1)
             b = st.tau_required.copy()
             if self.heel_spring > 0:
                 b -= np.einsum("kin,ki->n", st.J_contact, self.heel_spring_forces(st))
-            nb = Jc.shape[1]
-            lower = np.concatenate([st.f_min, np.zeros(nb)])
-            upper = np.concatenate([st.f_max, np.full(nb, np.inf)])
-            rows = np.arange(m.n)
+            zeros, infs = self._pyramid_bounds(Jc.shape[1])
+            lower = np.concatenate((st.f_min, zeros))
+            upper = np.concatenate((st.f_max, infs))
+            rows = self._all_rows
             if demand is not None:
                 b = b + demand
             if residual_weight is not None:
@@ -807,10 +858,24 @@ class Statics:
             lower, upper = st.f_min.copy(), st.f_max.copy()
         return A, b, lower, upper, rows, nm
 
+    def _pyramid_bounds(self, nb: int):
+        """(0, ∞) bounds of nb pyramid weights, kept per count (read only)."""
+        out = self._bounds_cache.get(nb)
+        if out is None:
+            out = self._bounds_cache[nb] = (np.zeros(nb), np.full(nb, np.inf))
+            for a in out:
+                a.setflags(write=False)
+        return out
+
     def _ineq(self, st: State, mask: np.ndarray, nx: int, nm: int):
         """Heel-pad capacity rows: Σ β (the normal force) of a heel point ≤ k·(pad − z)."""
         if self.heel_pad <= 0 or self.ground != "contact" or self.heel_spring > 0:
-            return np.zeros((0, nx)), np.zeros(0)
+            out = self._no_ineq.get(nx)
+            if out is None:
+                out = self._no_ineq[nx] = (np.zeros((0, nx)), np.zeros(0))
+                for a in out:
+                    a.setflags(write=False)
+            return out
         idx = np.flatnonzero(mask)
         rows, rhs = [], []
         for j, i in enumerate(idx):
@@ -881,23 +946,29 @@ class Statics:
         key = (self.ground, nx, mask.tobytes(), rw is not None)
         ne = A.shape[0]
         ns = nx + ne + len(dvec)
-        sense = np.zeros(ns, dtype=np.int32)
-        sense[nx:nx + ne] = _EQ
-        if warm and self._warm is not None and self._warm[0] == key and len(self._warm[1]) == ns:
-            sense[:nx] = self._warm[1][:nx]
-            sense[nx + ne:] = self._warm[1][nx + ne:]
+        last = self._warm
+        if warm and last is not None and last[0] == key and len(last[1]) == ns:
+            sense = last[1].copy()  # the last solve's sense: its equality rows are marked _EQ too
+        else:
+            sense = np.zeros(ns, dtype=np.int32)
+            sense[nx:nx + ne] = _EQ
         bounds_ok = bool((lower <= upper + 1e-9).all()) and (not len(dvec) or bool((dvec >= -1e-9).all()))
         ok = False
-        kkt = None
+        kkt = compiled = None
         self.active_set_corrections = -1
+        nr = m.n_root if rw is not None else 0
         if warm and bounds_ok and sense[:nx].any() and self.ground == "contact":
             if numba is not None and not len(dvec):
-                kkt = self._on_active_set_compiled(st.q, A, b, lower, upper, h, sense, nx, ne)
+                compiled = self._on_active_set_compiled(st.q, A, b, lower, upper, h, sense, nx, ne, nm,
+                                                        (nx - nm - nr) // 4)
+                if compiled is not None:
+                    kkt, at_lo, at_up, new_sense, residual, cost, point_forces = compiled
             else:
                 kkt = self._on_active_set(st.q, A, b, C, dvec, lower, upper, h, sense, nx, ne)
         if kkt is not None:
             x, lam = kkt.x, kkt.lam
-            residual = float(np.abs(A @ x - b).max())
+            if compiled is None:
+                residual = float(np.abs(A @ x - b).max())
             ok = True
         else:
             x, lam, residual, ok, flag = self._daqp_chain(A, b, C, dvec, lower, upper, h, H, sense, nx, ne,
@@ -915,28 +986,25 @@ class Statics:
         if not ok:
             self._warm = None
             return self._infeasible(st, mask, A, b, lower, upper, rows, nm, ms, flag)
-        new_sense = sense.copy()
-        if kkt is not None and not len(dvec):
-            # the kernel's own active set: its free unknowns are inside their bounds by the
-            # margin, its fixed ones exactly on them
-            at_lo = kkt.fixed & (x == lower)
-            at_up = kkt.fixed & ~at_lo
-        else:
+        if compiled is None:
+            new_sense = sense.copy()
             tol = 1e-9
             fin_lo, fin_up = np.isfinite(lower), np.isfinite(upper)
             lo0, up0 = np.where(fin_lo, lower, 0.0), np.where(fin_up, upper, 0.0)
             at_lo = fin_lo & (np.abs(x - lo0) <= tol * np.maximum(1.0, np.abs(lo0)))
             at_up = fin_up & (np.abs(x - up0) <= tol * np.maximum(1.0, np.abs(up0))) & ~at_lo
-        new_sense[:nx] = np.where(at_lo, _ACTIVE | _LOWER, np.where(at_up, _ACTIVE, 0))
-        if len(dvec):
-            new_sense[nx + ne:] = np.where(np.abs(C @ x - dvec) <= 1e-7 * np.maximum(1, np.abs(dvec)), _ACTIVE, 0)
+            new_sense[:nx] = np.where(at_lo, _ACTIVE | _LOWER, np.where(at_up, _ACTIVE, 0))
+            if len(dvec):
+                new_sense[nx + ne:] = np.where(np.abs(C @ x - dvec) <= 1e-7 * np.maximum(1, np.abs(dvec)), _ACTIVE, 0)
+            if kkt is not None and len(dvec) and not np.array_equal(new_sense, sense):
+                kkt = None  # an unknown ended on its bound: the factorisation is not that of the result's active set
+            if kkt is not None and not np.array_equal(kkt.fixed, at_lo | at_up):
+                kkt = None
+            cost = float(0.5 * (h @ (x * x)))
+        # else: the kernel's own active set (its free unknowns inside their bounds by the margin,
+        # its fixed ones exactly on them), whose factorisation is that of the result's
         self._warm = (key, new_sense)
-        if kkt is not None and not np.array_equal(new_sense, sense) and len(dvec):
-            kkt = None  # an unknown ended on its bound: the factorisation is not that of the result's active set
-        if kkt is not None and not np.array_equal(kkt.fixed, at_lo | at_up):
-            kkt = None
         res_f = res_m = _ZERO3
-        nr = m.n_root if rw is not None else 0
         if rw is not None:
             Rroot = np.zeros(9)
             mujoco.mju_quat2Mat(Rroot, st.qpos[3:7])
@@ -947,7 +1015,7 @@ class Statics:
             cf = np.zeros((k, 3))
             beta = x[nm:nx - nr].reshape(-1, 4)
             bmask = mask & ~self._is_heel if self.heel_spring > 0 else mask
-            cf[bmask] = beta @ self.D.T
+            cf[bmask] = beta @ self.D.T if compiled is None else point_forces
             if self.heel_spring > 0:
                 cf += self.heel_spring_forces(st)
             base_res = np.zeros(m.n_root)
@@ -957,7 +1025,7 @@ class Statics:
             base_res = (st.B @ x[:nm] + tau_c - st.tau_required)[: m.n_root]
         return StaticsResult(True, x[:nm].copy(), mask.copy(), cf, residual, base_res, self.ground, "optimal",
                              active_lower=at_lo[:nm], active_upper=at_up[:nm], solve_ms=ms,
-                             cost=float(0.5 * (h @ (x * x))), residual_force=res_f, residual_moment=res_m,
+                             cost=cost, residual_force=res_f, residual_moment=res_m,
                              x=x, multipliers=lam, sense=new_sense, demand=demand, residual_weight=rw,
                              system=(st.q, A, b, C, dvec), kkt=kkt)
 
@@ -1111,24 +1179,20 @@ class Statics:
         lam[nx + ne:][act] = nu[ne:]
         return ActiveSetSolution(q, x, lam, fixed, act, Aa, ba, cho, AfH, Af)
 
-    def _on_active_set_compiled(self, q, A, b, lower, upper, h, sense, nx, ne) -> "ActiveSetSolution | None":
+    def _on_active_set_compiled(self, q, A, b, lower, upper, h, sense, nx, ne, nm, kp):
         """`_on_active_set` as one compiled kernel (problems without inequality rows), which also
         corrects a warm active set that is not optimal (up to ACTIVE_SET_CORRECTIONS times, see
         `_active_set_kernel`). Every solution it returns meets the same KKT conditions with the
-        same margins, so it is the QP's unique optimum; None hands the problem to daqp.
+        same margins, so it is the QP's unique optimum; None hands the problem to daqp. Else
+        (solution, at lower bound, at upper bound, new warm sense, residual, cost, forces of the
+        kp points with pyramid columns), computed in the kernel as `solve` would from the solution.
         `active_set_corrections` says how many corrections the last accepted solve took."""
-        ws = sense[:nx]
-        fixed = (ws & _ACTIVE) != 0
-        at_lo = fixed & ((ws & _LOWER) != 0)
-        out = _active_set_kernel(A, b, lower, upper, h, fixed, at_lo, ACTIVE_SET_TOL, ACTIVE_SET_CORRECTIONS)
-        changes, x, nu, fixed, g, L, AfH, Af = out
+        out = _warm_kernel(A, b, lower, upper, h, sense, nx, ACTIVE_SET_TOL, ACTIVE_SET_CORRECTIONS, self.D, nm, kp)
+        changes, x, lam, fixed, at_lo, at_up, new_sense, L, AfH, Af, residual, cost, F = out
         if changes < 0:
             return None
         self.active_set_corrections = int(changes)
-        lam = np.zeros(len(sense))
-        lam[:nx][fixed] = -g[fixed]
-        lam[nx:nx + ne] = nu
-        return ActiveSetSolution(q, x, lam, fixed, np.zeros(0, bool), A, b, L, AfH, Af)
+        return ActiveSetSolution(q, x, lam, fixed, _NO_ROWS, A, b, L, AfH, Af), at_lo, at_up, new_sense, residual, cost, F
 
     def _infeasible(self, st, mask, A, b, lower, upper, rows, nm, ms, flag) -> StaticsResult:
         """Least-squares relaxation: which DOFs the muscles (and ground) cannot hold, by how much."""
@@ -1314,10 +1378,14 @@ class Statics:
         if not own and act.any():
             A = np.vstack([A, C[act]])
             b = np.concatenate([b, dvec[act]])
-        fixed = np.zeros(nx, bool)
-        fixed[: nm] = res.active_lower | res.active_upper
-        if self.ground == "contact":
-            fixed[nm:] = (res.sense[nm:nx] & _ACTIVE).astype(bool)
+        if own:
+            # the solve keeps its factorisation only when the fixed set is the result's active set
+            fixed = res.kkt.fixed.copy()
+        else:
+            fixed = np.zeros(nx, bool)
+            fixed[: nm] = res.active_lower | res.active_upper
+            if self.ground == "contact":
+                fixed[nm:] = (res.sense[nm:nx] & _ACTIVE).astype(bool)
         at_lower = np.zeros(nx, bool)
         at_lower[:nm] = res.active_lower
         if self.ground == "contact":
@@ -1326,7 +1394,7 @@ class Statics:
             coords = list(range(3 if m.has_root else 0, m.n))
         else:
             coords = [int(c) for c in coords]
-        factor = res.kkt if own and np.array_equal(res.kkt.fixed, fixed) else None
+        factor = res.kkt if own else None
         if method != "finite_differences" and self._analytic():
             return self._analytic_derivatives(q, res, st, coords, mask, A, b, act, fixed, at_lower, nm, factor)
         col = {c: j for j, c in enumerate(coords)}
@@ -1390,8 +1458,8 @@ class Statics:
         chain formulas of muscleik.kinematics, bounds through f_bound'(L)·∂L/∂θ."""
         m = self.model
         n, nx, nr = m.n, A.shape[1], A.shape[0]
-        cs = np.asarray(coords, int)
-        nc = len(cs)
+        cs = _columns(coords)
+        nc = len(coords)
         H = m.length_hessians(st.q, st)
         kin = st.kinematic_terms
         pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)  # pyramid columns J_iᵀ D
@@ -1413,7 +1481,7 @@ class Statics:
         return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
                                   n_muscles=nm, hessian=self._cost_weights(nx, nm, res.residual_weight), db=db, dbound=dbound,
                                   muscle_hessians=H, kinematics=kin, points=pts, friction_basis=self.D,
-                                  factor=factor)
+                                  factor=factor, _cols=(coords, cs))
 
     def effort_gradient(self, q: np.ndarray, res: StaticsResult, st: State | None = None,
                         derivs: ProblemDerivatives | None = None) -> np.ndarray:
