@@ -577,24 +577,30 @@ def test_stack_scales_and_orders_rows_as_written_out_row_by_row():
                                                    simple=True)])
 
 
-@pytest.mark.parametrize("cls", ["Rows", "StackedQP"])
+@pytest.mark.parametrize("cls", ["Rows", "StackedQP", "BodyPosition", "BodyOrientation"])
 def test_rows_constructor_takes_every_field_in_order(cls):
-    # Rows and StackedQP set their fields in one call (their own __init__): a field added to the
-    # class must be added there too, in the same order and with the same default.
+    # These set their fields in one call (their own __init__): a field added to the class must
+    # be added there too, in the same order and with the same default.
     import dataclasses
     import inspect
 
-    from muscleik.ik import StackedQP
+    from muscleik.ik import BodyOrientation, BodyPosition, StackedQP
 
-    cls = {"Rows": Rows, "StackedQP": StackedQP}[cls]
+    cls = {"Rows": Rows, "StackedQP": StackedQP, "BodyPosition": BodyPosition, "BodyOrientation": BodyOrientation}[cls]
     params = list(inspect.signature(cls.__init__).parameters.values())[1:]
-    fields = dataclasses.fields(cls)
+    fields = [f for f in dataclasses.fields(cls) if f.init]
     assert [p.name for p in params] == [f.name for f in fields]
     assert [p.default for p in params] == [inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default
                                            for f in fields]
     values = [object() for _ in fields]
+    if cls is BodyPosition:  # the target and axes are read (the free axes)
+        values[1], values[4] = np.array([0.1, np.nan, 0.3]), (0, 1)
+    if cls is BodyOrientation:  # the target is read (its quaternion)
+        values[1] = np.eye(3)
     made = cls(*values)
     assert all(getattr(made, f.name) is v for f, v in zip(fields, values))
+    again = dataclasses.replace(made)  # through the same __init__
+    assert all(getattr(again, f.name) is v for f, v in zip(fields, values))
     with pytest.raises(dataclasses.FrozenInstanceError):
         made.level = None
     r = Rows(Level.FEET, "x", np.eye(2), np.zeros(2), np.ones(2), "m", 0.5, True)

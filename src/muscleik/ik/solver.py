@@ -304,7 +304,7 @@ class LexicographicSolver:
         # Accept only verified solutions (daqp has been seen to return non-optimal exits).
         if len(A):
             r, n = A @ x, len(f)
-            if max((bl[n:] - r).max(), (r - bu[n:]).max()) > VERIFY_TOL:  # (bl ≤ bu: one side at most)
+            if np.maximum(bl[n:] - r, r - bu[n:]).max() > VERIFY_TOL:  # (bl ≤ bu: one side at most)
                 return None
         return np.asarray(x, float)
 

@@ -38,7 +38,7 @@ def rotation_error(R_target: np.ndarray, R: np.ndarray, q_target: np.ndarray | N
     return w
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class BodyPosition:
     """A segment's origin at a world position; NaN components are free axes."""
 
@@ -48,12 +48,15 @@ class BodyPosition:
     name: str
     axes: tuple[int, ...] = (0, 1, 2)
     unit: str = "m"
-    # The axes with a finite target, found once (a feet task lives as long as its anchors).
+    # The axes with a finite target, found once (None: every axis, by slices).
     _free: list[int] | None = field(init=False, repr=False, compare=False)
 
-    def __post_init__(self):
-        free = [a for a in self.axes if math.isfinite(self.target[a])]
-        object.__setattr__(self, "_free", None if free == [0, 1, 2] else free)  # None: every axis, by slices
+    def __init__(self, body: str, target: np.ndarray, level: Level, name: str, axes: tuple[int, ...] = (0, 1, 2),
+                 unit: str = "m"):
+        # The fields in one call, as `Rows` does (the pelvis task is made at every IK step).
+        free = [a for a in axes if math.isfinite(target[a])]
+        self.__dict__.update(body=body, target=target, level=level, name=name, axes=axes, unit=unit,
+                             _free=None if free == [0, 1, 2] else free)
 
     def rows(self, ctx: StepContext) -> Rows:
         axes = self._free
@@ -80,7 +83,7 @@ class BodyPosition:
         return math.sqrt(d @ d)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class BodyOrientation:
     """A segment's orientation at a world rotation matrix."""
 
@@ -91,8 +94,9 @@ class BodyOrientation:
     unit: str = "rad"
     _q: np.ndarray = field(init=False, repr=False, compare=False)  # the target's quaternion, found once
 
-    def __post_init__(self):
-        object.__setattr__(self, "_q", _quat(self.target))
+    def __init__(self, body: str, target: np.ndarray, level: Level, name: str, unit: str = "rad"):
+        # The fields in one call, as `Rows` does.
+        self.__dict__.update(body=body, target=target, level=level, name=name, unit=unit, _q=_quat(target))
 
     def rows(self, ctx: StepContext) -> Rows:
         st = ctx.st
