@@ -756,6 +756,7 @@ class Statics:
         self._bounds_cache: dict = {}  # pyramid weights -> their (lower, upper) bounds
         self._no_ineq: dict = {}  # unknowns -> (C, d) without rows
         self._all_rows = np.arange(model.n)
+        self._pyramid_points = None  # (contact mask of the last result, its points with pyramid columns)
         self._all_rows.setflags(write=False)
         self._setup_branches()
 
@@ -823,7 +824,13 @@ class Statics:
         `residual_weight` appends the six root residual unknowns r (free, last columns) whose
         rows are the root's (contact ground model only).
         """
+        return self._problem(st, mask, demand, residual_weight)[:6]
+
+    def _problem(self, st: State, mask: np.ndarray, demand: np.ndarray | None = None,
+                 residual_weight: tuple | None = None):
+        """`problem` and the contact points with pyramid columns (None for the prescribed ground)."""
         m = self.model
+        idx = None
         nm = len(m.muscle_names)
         if self.ground == "contact":
             if self.heel_spring > 0:
@@ -856,7 +863,7 @@ class Statics:
             A = st.B[rows]
             b = (st.tau_required - tau_c + (0.0 if demand is None else demand))[rows]
             lower, upper = st.f_min.copy(), st.f_max.copy()
-        return A, b, lower, upper, rows, nm
+        return A, b, lower, upper, rows, nm, idx
 
     def _pyramid_bounds(self, nb: int):
         """(0, ∞) bounds of nb pyramid weights, kept per count (read only)."""
@@ -936,7 +943,7 @@ class Statics:
             if demand.shape != (m.n,) or not np.isfinite(demand).all():
                 raise ValueError(f"demand must be {m.n} finite generalised forces (N, N·m), got shape {demand.shape}")
         rw = self._residual_weights(residual_weight)
-        A, b, lower, upper, rows, nm = self.problem(st, mask, demand, rw)
+        A, b, lower, upper, rows, nm, points = self._problem(st, mask, demand, rw)
         nx = A.shape[1]
         if self._H is None or self._H[0] != (nx, nm, rw):
             h = self._hessian(nx, nm, rw)
@@ -1023,7 +1030,9 @@ class Statics:
             cf = self.prescribed_contact_forces(st, mask)
             tau_c = np.einsum("kin,ki->n", st.J_contact, cf)
             base_res = (st.B @ x[:nm] + tau_c - st.tau_required)[: m.n_root]
-        return StaticsResult(True, x[:nm].copy(), mask.copy(), cf, residual, base_res, self.ground, "optimal",
+        mask = mask.copy()
+        self._pyramid_points = (mask, points)  # for `problem_derivatives` of this result
+        return StaticsResult(True, x[:nm].copy(), mask, cf, residual, base_res, self.ground, "optimal",
                              active_lower=at_lo[:nm], active_upper=at_up[:nm], solve_ms=ms,
                              cost=cost, residual_force=res_f, residual_moment=res_m,
                              x=x, multipliers=lam, sense=new_sense, demand=demand, residual_weight=rw,
@@ -1391,12 +1400,14 @@ class Statics:
         if self.ground == "contact":
             at_lower[nm:] = fixed[nm:]
         if coords is None:
-            coords = list(range(3 if m.has_root else 0, m.n))
+            first = 3 if m.has_root else 0
+            coords, cols = list(range(first, m.n)), slice(first, m.n)
         else:
             coords = [int(c) for c in coords]
+            cols = None
         factor = res.kkt if own else None
         if method != "finite_differences" and self._analytic():
-            return self._analytic_derivatives(q, res, st, coords, mask, A, b, act, fixed, at_lower, nm, factor)
+            return self._analytic_derivatives(q, res, st, coords, mask, A, b, act, fixed, at_lower, nm, factor, cols)
         col = {c: j for j, c in enumerate(coords)}
         nc, nr = len(coords), A.shape[0]
         dA_out = np.zeros((nc, nr, nx))
@@ -1452,17 +1463,23 @@ class Statics:
         prescribed ground force is a clipped lever rule, differentiated by finite differences)."""
         return self.model.geometry == "fitted" and self.ground == "contact"
 
-    def _analytic_derivatives(self, q, res, st, coords, mask, A, b, act, fixed, at_lower, nm, factor=None) -> ProblemDerivatives:
+    def _analytic_derivatives(self, q, res, st, coords, mask, A, b, act, fixed, at_lower, nm, factor=None,
+                              cs=None) -> ProblemDerivatives:
         """`problem_derivatives` in closed form from one evaluation (see the class docstring of
         ProblemDerivatives): ∂B/∂θ = −∂²L/∂θ² from the path fit, ∂J_c/∂θ and ∂τ_g/∂θ from the
         chain formulas of muscleik.kinematics, bounds through f_bound'(L)·∂L/∂θ."""
         m = self.model
         n, nx, nr = m.n, A.shape[1], A.shape[0]
-        cs = _columns(coords)
+        if cs is None:
+            cs = _columns(coords)
         nc = len(coords)
         H = m.length_hessians(st.q, st)
         kin = st.kinematic_terms
-        pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)  # pyramid columns J_iᵀ D
+        last = self._pyramid_points
+        if last is not None and last[0] is mask and last[1] is not None:
+            pts = last[1]  # the solve's, for the result's own (unchanged) mask
+        else:
+            pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)  # pyramid columns J_iᵀ D
         db = np.zeros((nc, nr))
         db[:, :n] = -kin.gravity_stiffness()[:, cs].T
         Jc = st.J_contact
