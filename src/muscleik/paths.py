@@ -164,8 +164,14 @@ def _evaluate_groups(theta, coords, ncoords, centre, half, exps, nterms, coef, o
                 pv[s] = pw[s, exps[g, k, s]]
                 v *= pv[s]
             phi[k, 0] = v
+            # A derivative in a coordinate the term does not contain (exponent 0; 0 or 1 for the
+            # second) is zero: written as such, without the products (the same value).
             for s in range(D):
-                d = dpw[s, exps[g, k, s]]
+                es = exps[g, k, s]
+                if es == 0:
+                    phi[k, 1 + s] = 0.0
+                    continue
+                d = dpw[s, es]
                 for r in range(D):
                     if r != s:
                         d *= pv[r]
@@ -173,11 +179,17 @@ def _evaluate_groups(theta, coords, ncoords, centre, half, exps, nterms, coef, o
             if hessian:
                 j = 1 + D
                 for s in range(D):
+                    es = exps[g, k, s]
                     for t in range(s, D):
+                        et = exps[g, k, t]
+                        if es == 0 or et == 0 or (s == t and es == 1):
+                            phi[k, j] = 0.0
+                            j += 1
+                            continue
                         if s == t:
-                            h = ddpw[s, exps[g, k, s]]
+                            h = ddpw[s, es]
                         else:
-                            h = dpw[s, exps[g, k, s]] * dpw[t, exps[g, k, t]]
+                            h = dpw[s, es] * dpw[t, et]
                         for r in range(D):
                             if r != s and r != t:
                                 h *= pv[r]
