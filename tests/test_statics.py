@@ -449,15 +449,15 @@ def test_a_compiled_kkt_solve_that_differs_from_the_arrays_is_not_used(model, sq
     differs in the last bit (a BLAS that sums in another order) is reported and not used."""
     from muscleik import statics as S
 
-    kernel = S._kkt_kernel
+    kernel = S._kkt_solve
 
     def off_by_a_bit(*args):
-        ok = kernel(*args)
+        status = kernel(*args)
         out = args[-1]
         out[np.nonzero(out)[0][0], np.nonzero(out)[1][0]] *= 1 + 2**-52
-        return ok
+        return status
 
-    monkeypatch.setattr(S, "_kkt_kernel", off_by_a_bit)
+    monkeypatch.setattr(S, "_kkt_solve", off_by_a_bit)
     monkeypatch.setattr(S, "_KKT_KERNEL_OK", None)
     s = Statics(model)
     st = model.evaluate(squat)

@@ -39,7 +39,7 @@ try:  # the compiled active-set solve (a dependency); `Statics._on_active_set` i
 except ImportError:  # pragma: no cover
     numba = None
 
-from muscleik.kinematics import KinematicTerms
+from muscleik.kinematics import KinematicTerms, _ancestor_pairs, _contracted_kernel, _force_kernel
 from muscleik.paths import MuscleHessians
 from muscleik.model import GRAVITY, SIDE_NAMES, SIDES, Model, State
 
@@ -286,40 +286,35 @@ class ProblemDerivatives:
         if (_KKT_KERNEL_OK is False or self.dA_dense is not None or H is None or kin is None
                 or not kin.compiled or (n is not None and n != H.n)):
             return None
-        fixed, x, A, h = self.fixed, self.x, self.A, self.hessian
-        free = ~fixed
         if self.factor is not None:  # the statics' own factorisation of this active set
             cho, AfH, Af = self.factor.cho, self.factor.AfH, self.factor.Af
+            if not (_contiguous(Af) and _contiguous(AfH)):
+                return None  # the kernel's BLAS calls are numpy's for these layouts only
         else:
-            Af = A[:, free]
-            AfH = Af * (1.0 / h[free])
-            cho, info = scipy.linalg.lapack.dpotrf(AfH @ Af.T, lower=1)
-            if info != 0:
-                return None
-        if not (H.blocks.flags.c_contiguous and _contiguous(Af) and _contiguous(AfH)):
-            return None  # the kernel's BLAS calls are numpy's for these layouts only
+            cho = AfH = Af = _EMPTY2  # the kernel factors A_F H_F⁻¹ A_Fᵀ as `solve_kkt_numpy` does
+        if not H.blocks.flags.c_contiguous:
+            return None
         nu_given = nu is not None
-        if nu is None:
-            nu = -scipy.linalg.lapack.dpotrs(cho, Af @ x[free], lower=1)[0]
-        pts, nm, nh = self.points, self.n_muscles, H.n
-        k = len(pts)
-        if k:
-            F = x[nm:nm + 4 * k].reshape(k, 4) @ self.friction_basis.T  # (k', 3) point forces, as in `dA_x`
-            K = kin.force_stiffness(F, pts)
-            Z = kin.contracted_point_derivatives(nu[:nh], pts)
-        else:
-            K, Z = _EMPTY2, _EMPTY3
+        nu_in = _EMPTY1 if nu is None else np.ascontiguousarray(nu, dtype=float)
+        pairs, mutual = _ancestor_pairs(kin.anc)
         coords = self._coord_array()
-        out = np.zeros((len(x), nh))
-        ok = _kkt_kernel(H.blocks, H.coords, nh, x, nu, K, Z, self.friction_basis, coords, fixed,
-                         self.db, self.dbound, A, h, AfH, Af, cho, out)
+        out = np.zeros((len(self.x), H.n))
+        status = _kkt_solve(H.blocks, H.coords, H.n, self.x, nu_in, self.friction_basis, coords, self.fixed,
+                            self.db, self.dbound, self.A, self.hessian, AfH, Af, cho, kin.cdof, kin.J_points,
+                            self._points64(), pairs, mutual, kin.dof_coord, kin.G, kin.curvature, out)
+        ok = status == 0
         if not ok:
             return None
         if _KKT_KERNEL_OK is None:
-            _KKT_KERNEL_OK = _kkt_kernel_agrees(out[:, coords], self.solve_kkt_numpy(nu if nu_given else None))
+            _KKT_KERNEL_OK = _kkt_kernel_agrees(out[:, coords], self.solve_kkt_numpy(nu_in if nu_given else None))
             if not _KKT_KERNEL_OK:
                 return None
         return out
+
+    def _points64(self) -> np.ndarray:
+        """`points` as int64 (the compiled kinematics' index type)."""
+        p = self.points
+        return p if p.dtype == np.int64 else p.astype(np.int64)
 
     def _coord_array(self) -> np.ndarray:
         """`coords` as an int64 array (kept: the coordinates do not change)."""
@@ -685,6 +680,86 @@ def _kkt_kernel(blocks, mcoords, n, x, nu, K, Z, Dfr, coords, fixed, db, dbound,
     return True
 
 
+def _kkt_with_terms(blocks, mcoords, n, x, nu_in, Dfr, coords, fixed, db, dbound, A, h, AfH, Af, L, cdof, J, pts,
+                    pairs, mutual, col, G, curvature, out):
+    """`_kkt_kernel` after what `ProblemDerivatives._solve_kkt_compiled` hands it, computed as its
+    array code did: ν = −S⁻¹ A_F x_F (unless given, `nu_in` non-empty), the point forces β Dᵀ,
+    and through muscleik.kinematics' compiled contractions (over the dofs: cdof, J, the ancestor
+    pairs, each dof's coordinate col, G, curvature) their stiffness K and the contraction Z.
+    0, or 2 if LAPACK refused its arguments."""
+    nx = x.shape[0]
+    nr = A.shape[0]
+    if nu_in.shape[0] == 0:
+        nfree = 0
+        for k in range(nx):
+            if not fixed[k]:
+                nfree += 1
+        xf = np.empty(nfree)
+        j = 0
+        for k in range(nx):
+            if not fixed[k]:
+                xf[j] = x[k]
+                j += 1
+        r = np.dot(Af, xf)
+        Lf = np.asfortranarray(L)
+        uplo = np.array([76], np.int8)  # "L"
+        dims = np.array([nr, 1], np.int32)
+        info = np.zeros(1, np.int32)
+        _dpotrs(uplo.ctypes, dims[0:].ctypes, dims[1:].ctypes, Lf.ctypes, dims[0:].ctypes, r.ctypes,
+                dims[0:].ctypes, info.ctypes)
+        if info[0] != 0:
+            return 2
+        nu = -r
+    else:
+        nu = nu_in
+    nm = mcoords.shape[0]
+    kp = pts.shape[0]
+    nG = G.shape[1]
+    K = np.zeros((nG, nG))
+    Z = np.zeros((kp, 3, nG))
+    if kp > 0:
+        F = np.dot(x[nm:nm + 4 * kp].reshape((kp, 4)), Dfr.T)
+        _force_kernel(cdof, J, pts, F, pairs, mutual, col, G, curvature, K)
+        _contracted_kernel(cdof, J, pts, nu[:n], pairs, mutual, col, G, curvature, Z)
+    if not _kkt_kernel(blocks, mcoords, n, x, nu, K, Z, Dfr, coords, fixed, db, dbound, A, h, AfH, Af, L, out):
+        return 2
+    return 0
+
+
+def _kkt_solve(blocks, mcoords, n, x, nu_in, Dfr, coords, fixed, db, dbound, A, h, AfH, Af, L, cdof, J, pts,
+               pairs, mutual, col, G, curvature, out):
+    """`_kkt_with_terms`, first factoring S = A_F H_F⁻¹ A_Fᵀ as `solve_kkt_numpy` does when no
+    factor is given (AfH empty): A_F and A_F H_F⁻¹ Fortran-ordered like numpy's a[:, mask], the
+    product by BLAS, the Cholesky factor by LAPACK's dpotrf. 1 if S is not positive definite."""
+    nr, nx = A.shape
+    if AfH.shape[0] == 0 and nr > 0:
+        nfree = 0
+        for k in range(nx):
+            if not fixed[k]:
+                nfree += 1
+        Af2 = np.empty((nfree, nr)).T
+        AfH2 = np.empty((nfree, nr)).T
+        j = 0
+        for k in range(nx):
+            if not fixed[k]:
+                hinv = 1.0 / h[k]
+                for e in range(nr):
+                    Af2[e, j] = A[e, k]
+                    AfH2[e, j] = A[e, k] * hinv
+                j += 1
+        L2 = np.asfortranarray(np.dot(AfH2, Af2.T))
+        uplo = np.array([76], np.int8)  # "L"
+        dims = np.array([nr], np.int32)
+        info = np.zeros(1, np.int32)
+        _dpotrf(uplo.ctypes, dims.ctypes, L2.ctypes, dims.ctypes, info.ctypes)
+        if info[0] != 0:
+            return 1
+        return _kkt_with_terms(blocks, mcoords, n, x, nu_in, Dfr, coords, fixed, db, dbound, A, h, AfH2, Af2, L2,
+                               cdof, J, pts, pairs, mutual, col, G, curvature, out)
+    return _kkt_with_terms(blocks, mcoords, n, x, nu_in, Dfr, coords, fixed, db, dbound, A, h, AfH, Af, L,
+                           cdof, J, pts, pairs, mutual, col, G, curvature, out)
+
+
 def _contiguous(a: np.ndarray) -> bool:
     return a.flags.c_contiguous or a.flags.f_contiguous
 
@@ -701,8 +776,8 @@ def _kkt_kernel_agrees(compiled: np.ndarray, arrays: np.ndarray) -> bool:
 
 
 _KKT_KERNEL_OK = None if numba is not None else False  # None: not checked yet in this process
+_EMPTY1 = np.zeros(0)
 _EMPTY2 = np.zeros((0, 0))
-_EMPTY3 = np.zeros((0, 3, 0))
 if numba is not None:
     # LAPACK's dpotrs (the routine scipy.linalg.lapack.dpotrs wraps) and BLAS's dgemv (the one
     # numba's np.dot calls), linked by symbol name like numba's own BLAS calls, so that the
@@ -711,13 +786,17 @@ if numba is not None:
     from numba.extending import get_cython_function_address
     llvmlite.binding.add_symbol("muscleik_dpotrs", get_cython_function_address("scipy.linalg.cython_lapack", "dpotrs"))
     llvmlite.binding.add_symbol("muscleik_dgemv", get_cython_function_address("scipy.linalg.cython_blas", "dgemv"))
+    llvmlite.binding.add_symbol("muscleik_dpotrf", get_cython_function_address("scipy.linalg.cython_lapack", "dpotrf"))
     _dpotrs = numba.types.ExternalFunction("muscleik_dpotrs", numba.types.void(*[numba.types.voidptr] * 8))
     _dgemv = numba.types.ExternalFunction("muscleik_dgemv", numba.types.void(*[numba.types.voidptr] * 11))
+    _dpotrf = numba.types.ExternalFunction("muscleik_dpotrf", numba.types.void(*[numba.types.voidptr] * 5))
     _cholesky = numba.njit(cache=True)(_cholesky)
     _cholesky_solve = numba.njit(cache=True)(_cholesky_solve)
     _active_set_kernel = numba.njit(cache=True)(_active_set_kernel)
     _warm_kernel = numba.njit(cache=True)(_warm_kernel)
     _kkt_kernel = numba.njit(cache=True)(_kkt_kernel)
+    _kkt_with_terms = numba.njit(cache=True)(_kkt_with_terms)
+    _kkt_solve = numba.njit(cache=True)(_kkt_solve)
 
 
 class Statics:
