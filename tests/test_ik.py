@@ -456,6 +456,28 @@ def test_height_task_squat_gives_both_paper_results_with_the_default_posture_ter
     assert max(mn["heel_rise_m"].values()) >= 0.020  # the criterion decides it, not the levels
 
 
+@pytest.mark.parametrize("seed", [2, 4])
+def test_height_task_squat_does_not_hang_on_the_rounding_of_the_force_sensitivity(model, seed, monkeypatch):
+    # Two correct implementations of ∂f/∂θ differ by ≈ 1e-9 relative (the Schur complement's
+    # conditioning amplifies rounding). Noise of that size used to stall the unloaded height-task
+    # squat a whole frame (seed 2: pelvis 10 mm short, a statics without solution a frame later):
+    # a force level infeasible by 2.7e-6 N was frozen with no room for the pelvis step.
+    from muscleik.statics import Statics
+
+    rng = np.random.default_rng(seed)
+    exact = Statics.sensitivity
+
+    def rounded(self, *args, **kwargs):
+        out = exact(self, *args, **kwargs)
+        noise = lambda a: a * (1.0 + 1e-9 * rng.standard_normal(a.shape))  # noqa: E731
+        return tuple(noise(a) for a in out) if isinstance(out, tuple) else noise(out)
+
+    monkeypatch.setattr(Statics, "sensitivity", rounded)
+    s = ex.summary(ex.run_experiment("squat", config=IKConfig(pelvis="height"), model=model))
+    assert s["statics_infeasible_frames"] == 0 and s["pelvis_error_m"] <= 0.001
+    assert max(s["heel_rise_m"].values()) >= 0.020
+
+
 def _two_level_qp(lower: Level):
     # x = (a, b), criterion ½‖x‖², trust region |x_i| ≤ 1. A target a + b = 1.5 at the pelvis
     # level (reachable: a = b = 0.75), and b ≤ 0.2 at `lower` (the "heel" must not rise above

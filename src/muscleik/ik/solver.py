@@ -388,7 +388,12 @@ SLOWER_STEPS = (0.5, 0.25, 0.125)  # shorter steps of a level above an unmet one
 SLOWER_FOR = frozenset({Level.CONTACT})  # the levels a shorter step of the level above may keep met
 SLACK_REGS = (1e-8, 1e-6, 1e-4)  # weights of ‖Δθ‖² while a level's violation is minimised (first that solves)
 PROX = 1e-6  # daqp's proximal-point iterations for the slack QPs (their plain dual solve was seen to fail)
-FREEZE_TOL = 1e-9  # solver units: room added to a level's achieved violation when it is frozen
+# Solver units: room added to a level's achieved violation when it is frozen, the same as the
+# order tolerance the levels keep anyway (ORDER_TOL). A level can be infeasible by rounding alone
+# (a muscle at its bound, rows that are exactly consistent in exact arithmetic): at 1e-9 such a
+# level, frozen at its 2.7e-6 N least violation, left no room for a 1 cm pelvis step, and the
+# height-task squat stalled a frame or not depending on 1e-9 changes of ∂f/∂θ.
+FREEZE_TOL = ORDER_TOL
 PRIMAL_TOL = 1e-10  # solver units: daqp's feasibility tolerance (its default, 1e-6, would blur the order)
 VERIFY_TOL = 1e-8  # solver units: a QP solution must meet its rows to this
 
