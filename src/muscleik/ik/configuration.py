@@ -71,6 +71,8 @@ class Configuration:
     def set_statics_options(self, options: dict) -> None:
         """Keyword arguments of `Statics.solve` at this and later postures (a goal's demand, the
         root residual weights); a change forgets the statics solved so far."""
+        if not options and not self.statics_options:  # the usual case (static goals): nothing to compare
+            return
         same = options.keys() == self.statics_options.keys() and all(
             np.array_equal(np.asarray(v), np.asarray(self.statics_options[k])) for k, v in options.items())
         if not same:
