@@ -426,6 +426,11 @@ def test_the_compiled_kkt_solve_gives_the_arrays_bits_along_a_squat(model, optio
             continue
         d = s.problem_derivatives(q, r, st)
         pad_rows += len(d.b) > model.n
+        # the compiled gravity and bound terms against their array code
+        nm = len(r.forces)
+        assert np.array_equal(d.db[:, : model.n], -st.kinematic_terms.gravity_stiffness()[:, d.coords].T)
+        assert np.array_equal(d.dbound[:, :nm], np.where(r.active_lower, st.df_min_dL, st.df_max_dL) * -st.B[d.coords])
+        assert not d.dbound[:, nm:].any()
         for factor in ([d.factor, None] if d.factor is not None else [None]):
             d.factor = factor
             compiled = d._solve_kkt_compiled(n=model.n)

@@ -39,7 +39,7 @@ try:  # the compiled active-set solve (a dependency); `Statics._on_active_set` i
 except ImportError:  # pragma: no cover
     numba = None
 
-from muscleik.kinematics import KinematicTerms, _ancestor_pairs, _contracted_kernel, _force_kernel
+from muscleik.kinematics import KinematicTerms, _ancestor_pairs, _contracted_kernel, _force_kernel, _gravity_kernel
 from muscleik.paths import MuscleHessians
 from muscleik.model import GRAVITY, SIDE_NAMES, SIDES, Model, State
 
@@ -726,6 +726,24 @@ def _kkt_with_terms(blocks, mcoords, n, x, nu_in, Dfr, coords, fixed, db, dbound
     return 0
 
 
+def _gravity_and_bound_terms(cdof, com_offset, dof_mass, g, J, n_contacts, load_wrench, pairs, mutual, col, G,
+                             curvature, coords, at_lower, df_min, df_max, B, db, dbound):
+    """db[:, :n] = −(∂τ_g/∂θ)[:, coords]ᵀ (muscleik.kinematics' compiled gravity stiffness) and
+    dbound[:, :m] = f_bound'(L)·(−B[coords]) with the bound each muscle is at, as the array code
+    of `Statics._analytic_derivatives` writes them."""
+    n = G.shape[1]
+    S = np.zeros((n, n))
+    _gravity_kernel(cdof, com_offset, dof_mass, g, J, n_contacts, load_wrench, pairs, mutual, col, G, curvature, S)
+    m = df_min.shape[0]
+    for j in range(coords.shape[0]):
+        c = coords[j]
+        for a in range(n):
+            db[j, a] = -S[a, c]
+        for i in range(m):
+            w = df_min[i] if at_lower[i] else df_max[i]
+            dbound[j, i] = w * -B[c, i]
+
+
 def _kkt_solve(blocks, mcoords, n, x, nu_in, Dfr, coords, fixed, db, dbound, A, h, AfH, Af, L, cdof, J, pts,
                pairs, mutual, col, G, curvature, out):
     """`_kkt_with_terms`, first factoring S = A_F H_F⁻¹ A_Fᵀ as `solve_kkt_numpy` does when no
@@ -797,6 +815,7 @@ if numba is not None:
     _kkt_kernel = numba.njit(cache=True)(_kkt_kernel)
     _kkt_with_terms = numba.njit(cache=True)(_kkt_with_terms)
     _kkt_solve = numba.njit(cache=True)(_kkt_solve)
+    _gravity_and_bound_terms = numba.njit(cache=True)(_gravity_and_bound_terms)
 
 
 class Statics:
@@ -1560,7 +1579,16 @@ class Statics:
         else:
             pts = np.flatnonzero(mask & ~self._is_heel if self.heel_spring > 0 else mask)  # pyramid columns J_iᵀ D
         db = np.zeros((nc, nr))
-        db[:, :n] = -kin.gravity_stiffness()[:, cs].T
+        dbound = np.zeros((nc, nx))
+        if kin.compiled and numba is not None:
+            pairs, mutual = _ancestor_pairs(kin.anc)
+            _gravity_and_bound_terms(kin.cdof, kin.com_offset, kin.dof_mass, kin.gravity, kin.J_points, kin.n_contacts,
+                                     kin.load_wrench, pairs, mutual, kin.dof_coord, kin.G, kin.curvature,
+                                     np.asarray(coords, np.int64), res.active_lower, st.df_min_dL, st.df_max_dL, st.B,
+                                     db, dbound)
+        else:
+            db[:, :n] = -kin.gravity_stiffness()[:, cs].T
+            dbound[:, :nm] = np.where(at_lower[:nm], st.df_min_dL, st.df_max_dL) * -st.B[cs]
         Jc = st.J_contact
         if self.heel_spring > 0:
             # b −= Σ_heels J_kᵀ F_k with F_k,z = k_s·max(0, pad − z_k)
@@ -1572,8 +1600,6 @@ class Statics:
         if nr > n:  # active heel-pad capacity rows k·(pad − z), in the order `_ineq` makes them
             heels = np.array([i for i in np.flatnonzero(mask) if self._is_heel[i]], int)[act]
             db[:, n:] = -self.pad_stiffness * Jc[heels, 2][:, cs].T
-        dbound = np.zeros((nc, nx))
-        dbound[:, :nm] = np.where(at_lower[:nm], st.df_min_dL, st.df_max_dL) * -st.B[cs]
         return ProblemDerivatives(coords=coords, A=A, b=b, x=res.x.copy(), fixed=fixed, at_lower=at_lower,
                                   n_muscles=nm, hessian=self._cost_weights(nx, nm, res.residual_weight), db=db, dbound=dbound,
                                   muscle_hessians=H, kinematics=kin, points=pts, friction_basis=self.D,
