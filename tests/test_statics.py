@@ -517,3 +517,25 @@ def test_what_the_warm_kernel_reports_is_the_array_code_of_its_solution(model, s
         cf[r.contact_mask] = x[nm:nx - nr].reshape(-1, 4) @ s.D.T
         assert np.array_equal(r.contact_forces, cf)
     assert accepted >= least, accepted
+
+
+def test_the_compiled_equilibrium_matrix_is_the_array_expression_bit_for_bit(model, monkeypatch):
+    """[B | J_iᵀ D] from the compiled kernel equals the array expression on random postures and
+    contact sets (none included); a kernel that differs is caught at its first use and not used."""
+    from muscleik import statics as S
+
+    s = Statics(model)
+    rng = np.random.default_rng(5)
+    for t in range(40):
+        dq = np.r_[np.zeros(6), rng.normal(0, 0.05, model.n - 6)]
+        st = model.evaluate(model.integrate(model.squat_posture(rng.uniform(0.0, 0.2)), dq))
+        idx = np.flatnonzero(rng.random(len(model.contacts)) < (0.7 if t else 0.0))
+        A = S._equilibrium_kernel(st.B, st.J_contact, idx, s.D)
+        assert np.array_equal(A, s._equilibrium_matrix_numpy(st, idx))
+        assert np.array_equal(s.problem(st, np.isin(np.arange(len(model.contacts)), idx))[0], A)
+    kernel = S._equilibrium_kernel
+    monkeypatch.setattr(S, "_equilibrium_kernel", lambda *a: kernel(*a) * (1 + 2**-52))
+    monkeypatch.setattr(S, "_EQUILIBRIUM_KERNEL_OK", None)
+    with pytest.warns(RuntimeWarning, match="equilibrium matrix differs"):
+        A = s._equilibrium_matrix(st, idx)
+    assert S._EQUILIBRIUM_KERNEL_OK is False and np.array_equal(A, s._equilibrium_matrix_numpy(st, idx))

@@ -500,6 +500,26 @@ def _active_set_kernel(A, b, lower, upper, h, fixed0, at_lo0, tol, corrections):
     return -1, x, nu, fixed, g, L, AfH, Af
 
 
+def _equilibrium_kernel(B, J, idx, D):
+    """[B | J_iᵀ D for the points idx] (n, m + 4 k), each pyramid column summed over the three axes
+    in order, as numpy's stacked product `(J[idx].transpose(2, 0, 1) @ D)` does (its operand is
+    not contiguous, so numpy loops without BLAS)."""
+    n, m = B.shape
+    k = idx.shape[0]
+    out = np.empty((n, m + 4 * k))
+    for a in range(n):
+        for i in range(m):
+            out[a, i] = B[a, i]
+        for p in range(k):
+            r = idx[p]
+            for e in range(4):
+                acc = 0.0
+                for c in range(3):
+                    acc += J[r, c, a] * D[c, e]
+                out[a, m + 4 * p + e] = acc
+    return out
+
+
 def _warm_kernel(A, b, lower, upper, h, sense, nx, tol, corrections, D, nm, kp):
     """`_active_set_kernel` from the warm sense (daqp's codes) and, when it finds the optimum,
     what `Statics.solve` reports of it, computed as solve's array code does: (corrections used
@@ -794,6 +814,7 @@ def _kkt_kernel_agrees(compiled: np.ndarray, arrays: np.ndarray) -> bool:
 
 
 _KKT_KERNEL_OK = None if numba is not None else False  # None: not checked yet in this process
+_EQUILIBRIUM_KERNEL_OK = None if numba is not None else False  # the same for `_equilibrium_kernel`
 _EMPTY1 = np.zeros(0)
 _EMPTY2 = np.zeros((0, 0))
 if numba is not None:
@@ -812,6 +833,7 @@ if numba is not None:
     _cholesky_solve = numba.njit(cache=True)(_cholesky_solve)
     _active_set_kernel = numba.njit(cache=True)(_active_set_kernel)
     _warm_kernel = numba.njit(cache=True)(_warm_kernel)
+    _equilibrium_kernel = numba.njit(cache=True)(_equilibrium_kernel)
     _kkt_kernel = numba.njit(cache=True)(_kkt_kernel)
     _kkt_with_terms = numba.njit(cache=True)(_kkt_with_terms)
     _kkt_solve = numba.njit(cache=True)(_kkt_solve)
@@ -935,12 +957,11 @@ class Statics:
                 mask = mask & ~self._is_heel
             idx = np.flatnonzero(mask)
             # Columns of point i: J_iᵀ D (its four pyramid edges), all points at once.
-            Jc = (st.J_contact[idx].transpose(2, 0, 1) @ self.D).reshape(m.n, 4 * idx.size)
-            A = np.concatenate((st.B, Jc), axis=1)
+            A = self._equilibrium_matrix(st, idx)
             b = st.tau_required.copy()
             if self.heel_spring > 0:
                 b -= np.einsum("kin,ki->n", st.J_contact, self.heel_spring_forces(st))
-            zeros, infs = self._pyramid_bounds(Jc.shape[1])
+            zeros, infs = self._pyramid_bounds(4 * idx.size)
             lower = np.concatenate((st.f_min, zeros))
             upper = np.concatenate((st.f_max, infs))
             rows = self._all_rows
@@ -962,6 +983,26 @@ class Statics:
             b = (st.tau_required - tau_c + (0.0 if demand is None else demand))[rows]
             lower, upper = st.f_min.copy(), st.f_max.copy()
         return A, b, lower, upper, rows, nm, idx
+
+    def _equilibrium_matrix(self, st: State, idx: np.ndarray) -> np.ndarray:
+        """[B | J_iᵀ D for the points idx] (n, m + 4 k). Compiled (`_equilibrium_kernel`) where it is
+        checked to give the bits of the array expression, which is its reference."""
+        global _EQUILIBRIUM_KERNEL_OK
+        if _EQUILIBRIUM_KERNEL_OK is not False:
+            A = _equilibrium_kernel(st.B, st.J_contact, idx.astype(np.int64, copy=False), self.D)
+            if _EQUILIBRIUM_KERNEL_OK is True:
+                return A
+            _EQUILIBRIUM_KERNEL_OK = np.array_equal(A, self._equilibrium_matrix_numpy(st, idx))
+            if _EQUILIBRIUM_KERNEL_OK:
+                return A
+            import warnings
+            warnings.warn("the compiled equilibrium matrix differs from the array version: using the array version",
+                          RuntimeWarning, stacklevel=3)
+        return self._equilibrium_matrix_numpy(st, idx)
+
+    def _equilibrium_matrix_numpy(self, st: State, idx: np.ndarray) -> np.ndarray:
+        Jc = (st.J_contact[idx].transpose(2, 0, 1) @ self.D).reshape(self.model.n, 4 * idx.size)
+        return np.concatenate((st.B, Jc), axis=1)
 
     def _pyramid_bounds(self, nb: int):
         """(0, ∞) bounds of nb pyramid weights, kept per count (read only)."""
