@@ -1187,9 +1187,6 @@ class Statics:
             bl = np.concatenate([lower, b, np.full(len(dvec), -np.inf)])
         else:
             AC, bu, bl = A, np.concatenate([upper, b]), np.concatenate([lower, b])
-        cold = sense.copy()
-        cold[:nx] = 0
-        cold[nx + ne:] = 0
         # Warm start first; then cold; then daqp's proximal-point iterations, which cope with the
         # near-degenerate problems (many contact edges) where the plain dual active set stalls;
         # last the same QP in unknowns scaled to unit cost (y = √h x), better conditioned when
@@ -1203,14 +1200,23 @@ class Statics:
         # An uncapped attempt is made only where its capped twin stopped at the cap (daqp's
         # EXIT_ITERLIMIT): a capped attempt that ended otherwise (infeasible, cycling) would end
         # the same way again, iteration for iteration.
-        capped = {"iter_limit": WORKSPACE_ITER_LIMIT}
-        chain = ((cold, {}, False), (cold, {"eps_prox": 1e-6}, False), (cold, {}, True))
-        attempts = ((sense, {}, False, None),) + tuple((a, {**st_, **capped}, sc_, None) for a, st_, sc_ in chain) + \
-            tuple((a, st_, sc_, k + 1) for k, (a, st_, sc_) in enumerate(chain))
+        # (The later attempts are made only when the warm one, which usually succeeds, did not.)
+        def attempts():
+            yield sense, {}, False, None
+            cold = sense.copy()
+            cold[:nx] = 0
+            cold[nx + ne:] = 0
+            capped = {"iter_limit": WORKSPACE_ITER_LIMIT}
+            chain = ((cold, {}, False), (cold, {"eps_prox": 1e-6}, False), (cold, {}, True))
+            for a, st_, sc_ in chain:
+                yield a, {**st_, **capped}, sc_, None
+            for k, (a, st_, sc_) in enumerate(chain):
+                yield a, st_, sc_, k + 1
+
         x = lam = None
         residual, ok, flag = float("inf"), False, 0
         flags = []
-        for attempt_sense, settings, scaled, twin in attempts:
+        for attempt_sense, settings, scaled, twin in attempts():
             if twin is not None and flags[twin] != _DAQP_ITERLIMIT:
                 continue
             flags.append(None)
@@ -1229,7 +1235,9 @@ class Statics:
             if ok:
                 residual = float(np.abs(A @ x - b).max())
                 scale = max(1.0, np.abs(b).max())
-                viol = max(0.0, (lower - x).max(), (x - upper).max(), (C @ x - dvec).max(initial=0.0))
+                viol = max(0.0, (lower - x).max(), (x - upper).max())
+                if len(dvec):
+                    viol = max(viol, (C @ x - dvec).max())
                 ok = residual <= 1e-6 * scale and viol <= 1e-6 * max(1.0, np.abs(upper[np.isfinite(upper)]).max())
             if ok or not bounds_ok or (stop_at_infeasible and flag == _DAQP_INFEASIBLE):
                 break
