@@ -18,7 +18,11 @@ geometry (the path polynomials' second derivatives, the chain formulas of muscle
 and forward differences of the MuJoCo model quantities on the exact one (as MuJoCo's own mjd_*
 derivatives are); the result is checked against finite differences of the whole solve in the
 tests. A warm solve first checks (and may correct) the last active set in a compiled kernel;
-daqp solves what that does not.
+daqp solves what that does not. The per-step work (the equilibrium matrix, the warm solve's report,
+the closed-form derivatives' assembly and the KKT solve of ∂x/∂θ) runs in compiled kernels that
+repeat their array versions operation for operation and give the same bits (∂x/∂θ and the
+equilibrium matrix are compared with theirs at the first use in a process); the array versions stay
+as the fallback and the tests' reference.
 """
 
 from __future__ import annotations
