@@ -435,3 +435,19 @@ def test_compiled_posture_terms_equal_the_array_versions_bit_for_bit(name):
         assert np.array_equal(qpos, model.full_qpos_numpy(q)) and np.array_equal(model.full_qpos(q), qpos)
         assert np.array_equal(G, G2) and np.array_equal(C, C2)
     assert np.abs(C).max() > 0 and not np.array_equal(G, model.G0)
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_model_evaluates_its_own_jacobians(model, bent, how):
+    # The evaluation writes the segment Jacobians into views of a buffer made once per tuple of
+    # bodies; a copy's views are copies too and must not be written instead of its buffer.
+    import copy
+    import pickle
+
+    model.evaluate(bent, bodies=("pelvis", "toes_r"))
+    twin = copy.deepcopy(model) if how == "deepcopy" else pickle.loads(pickle.dumps(model))
+    q = bent.copy()
+    q[model.nq_root:] += 0.05
+    a, b = model.evaluate(q, bodies=("pelvis", "toes_r")), twin.evaluate(q, bodies=("pelvis", "toes_r"))
+    assert np.array_equal(a.J_contact, b.J_contact) and np.array_equal(a.J_com, b.J_com)
+    assert np.array_equal(a.J_body["pelvis"], b.J_body["pelvis"]) and np.array_equal(a.J_body["toes_r"], b.J_body["toes_r"])

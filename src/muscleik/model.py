@@ -796,9 +796,11 @@ class Model:
         """(body ids of `bodies`, a (feet + bodies, 6, nv) buffer, [(linear rows, angular rows,
         body id)] of every foot segment and body): made once per tuple of bodies, so that an
         evaluation's Jacobian calls write into views made in advance. The buffer is only read
-        into new arrays (products and gathers), never handed out."""
+        into new arrays (products and gathers), never handed out. A copied model (deepcopy,
+        pickle) has copies of the views that no longer look into its buffer: the plan is made
+        again then."""
         plan = self._jac_plans.get(bodies)
-        if plan is None:
+        if plan is None or (plan[2] and plan[2][0][0].base is not plan[1]):
             ids = [self._body_id(name) for name in bodies]
             feet = [int(b) for b in self._contact_bodies] if self.contacts else []
             Jb = np.empty((len(feet) + len(ids), 6, self.m.nv))
