@@ -597,8 +597,7 @@ class Model:
 
     @property
     def body_mass(self) -> float:
-        root = 1 if self.m.nbody > 1 else 0
-        return float(self.m.body_subtreemass[root])
+        return float(self.m.body_subtreemass[self._root_body])
 
     @property
     def load_mass(self) -> float:
@@ -925,7 +924,7 @@ class Model:
         root = self._root_body
         mujoco.mj_jacSubtreeCom(m, d, self._jac, root)
         Jc = self._jac @ G
-        M = float(m.body_subtreemass[root])
+        M = self.body_mass
         gvec = self._gravity
         com_sum = M * d.subtree_com[root]
         Jcom_sum = M * Jc

@@ -413,14 +413,12 @@ class PathFit:
     def hessians(self, theta: np.ndarray) -> "MuscleHessians":
         """∂²L/∂θ² of every muscle at θ, each over the coordinates it crosses (see `MuscleHessians`;
         the blocks of `exact_muscles` are zero)."""
+        if numba is not None:
+            return self.lengths_and_hessians(theta)[2]
         m, n = self.n_muscles, self.n
-        H = np.zeros((m,) + self._no_hessian.shape[1:])
-        if numba is None:
-            dense = np.zeros((m, n + 1, n + 1))
-            dense[:, :n, :n] = self.lengths_numpy(theta, True)[2]
-            H = dense[np.arange(m)[:, None, None], self._muscle_coords[:, :, None], self._muscle_coords[:, None, :]]
-        else:
-            _evaluate_groups(np.asarray(theta, float), *self._kernel_args, np.zeros(m), np.zeros((m, n)), H, True)
+        dense = np.zeros((m, n + 1, n + 1))
+        dense[:, :n, :n] = self.lengths_numpy(theta, True)[2]
+        H = dense[np.arange(m)[:, None, None], self._muscle_coords[:, :, None], self._muscle_coords[:, None, :]]
         return MuscleHessians(H, self._muscle_coords, n, self._muscle_flat)
 
     def lengths_numpy(self, theta: np.ndarray, hessian: bool = False):
@@ -781,13 +779,13 @@ class ChainPaths:
         Jc = self.jacobian(qpos)
         J = np.zeros((len(self.gear), self.nv))
         J[:, self.dof_index] = Jc
-        return self.gear * self.data.ten_length, J
+        return self.lengths(), J
 
     def moment_arms(self, qpos: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lengths (k,) and moment arms −(∂L/∂q · G)ᵀ (n, k) at the full model's qpos, G = ∂q/∂θ
         of the full model there."""
         Jc = self.jacobian(qpos)
-        return self.gear * self.data.ten_length, -(Jc @ G[self.dof_index]).T
+        return self.lengths(), -(Jc @ G[self.dof_index]).T
 
     def lengths(self) -> np.ndarray:
         """(k,) the muscles' lengths at the last pass."""

@@ -284,7 +284,7 @@ class ProblemDerivatives:
         """`solve_kkt` through `_kkt_kernel` as (nx, n) (n: the model's coordinates, default the
         Hessians'), zero in the columns not differentiated; None where the kernel does not apply
         (dense ∂A/∂θ, no compiled kinematics, a Schur complement that is not positive definite,
-        or a kernel found not to reproduce the arrays' bits, see `_kkt_kernel_agrees`)."""
+        or a kernel found not to reproduce the arrays' bits, see `_kernel_agrees`)."""
         global _KKT_KERNEL_OK
         H, kin = self.muscle_hessians, self.kinematics
         if (_KKT_KERNEL_OK is False or self.dA_dense is not None or H is None or kin is None
@@ -310,7 +310,7 @@ class ProblemDerivatives:
         if not ok:
             return None
         if _KKT_KERNEL_OK is None:
-            _KKT_KERNEL_OK = _kkt_kernel_agrees(out[:, coords], self.solve_kkt_numpy(nu_in if nu_given else None))
+            _KKT_KERNEL_OK = _kernel_agrees("∂x/∂θ", out[:, coords], self.solve_kkt_numpy(nu_in if nu_given else None))
             if not _KKT_KERNEL_OK:
                 return None
         return out
@@ -569,7 +569,7 @@ def _warm_kernel(A, b, lower, upper, h, sense, nx, tol, corrections, D, nm, kp):
 # order of the flattened blocks), every matrix product as the same BLAS call numpy makes (numba's
 # products call BLAS too; same routine, same transposition, same shapes), the Cholesky solves
 # through LAPACK's dpotrs as scipy calls it, and the same elementwise expressions. Whether this
-# gives the arrays' bits is checked at the first use in a process (`_kkt_kernel_agrees`): two BLAS
+# gives the arrays' bits is checked at the first use in a process (`_kernel_agrees`): two BLAS
 # builds could differ, and then the array version is used.
 
 def _kkt_kernel(blocks, mcoords, n, x, nu, K, Z, Dfr, coords, fixed, db, dbound, A, h, AfH, Af, L, out):
@@ -806,14 +806,14 @@ def _contiguous(a: np.ndarray) -> bool:
     return a.flags.c_contiguous or a.flags.f_contiguous
 
 
-def _kkt_kernel_agrees(compiled: np.ndarray, arrays: np.ndarray) -> bool:
-    """The first compiled ∂x/∂θ of a process against the array version, bit for bit."""
+def _kernel_agrees(what: str, compiled: np.ndarray, arrays: np.ndarray) -> bool:
+    """A kernel's first result in a process against its array version, bit for bit (warns if not)."""
     if np.array_equal(compiled, arrays):
         return True
     import warnings
     d = float(np.abs(compiled - arrays).max() / max(np.abs(arrays).max(), 1e-300))
-    warnings.warn(f"the compiled ∂x/∂θ differs from the array version by {d:.1e} relative (the BLAS numba "
-                  "calls is not numpy's?): using the array version", RuntimeWarning, stacklevel=3)
+    warnings.warn(f"the compiled {what} differs from the array version by {d:.1e} relative (the BLAS numba "
+                  "calls is not numpy's?): using the array version", RuntimeWarning, stacklevel=4)
     return False
 
 
@@ -996,12 +996,9 @@ class Statics:
             A = _equilibrium_kernel(st.B, st.J_contact, idx.astype(np.int64, copy=False), self.D)
             if _EQUILIBRIUM_KERNEL_OK is True:
                 return A
-            _EQUILIBRIUM_KERNEL_OK = np.array_equal(A, self._equilibrium_matrix_numpy(st, idx))
-            if _EQUILIBRIUM_KERNEL_OK:
-                return A
-            import warnings
-            warnings.warn("the compiled equilibrium matrix differs from the array version: using the array version",
-                          RuntimeWarning, stacklevel=3)
+            arrays = self._equilibrium_matrix_numpy(st, idx)
+            _EQUILIBRIUM_KERNEL_OK = _kernel_agrees("equilibrium matrix", A, arrays)
+            return A if _EQUILIBRIUM_KERNEL_OK else arrays
         return self._equilibrium_matrix_numpy(st, idx)
 
     def _equilibrium_matrix_numpy(self, st: State, idx: np.ndarray) -> np.ndarray:
